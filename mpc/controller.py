@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import null_space
 
 from .basis import LaguerreBasis
 from .problem import Problem, Solution, Status
@@ -35,6 +36,9 @@ FloatArray = NDArray[np.float64]
 logger = logging.getLogger(__name__)
 
 __all__ = ["Controller", "ControllerConfig"]
+
+_SNAP = 1e-4
+"""The governor's step left below this (m, rad) is taken whole."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,12 @@ class ControllerConfig:
         No new iteration of Algorithm 1 starts after this much of the tick, s; 0 disables.
     exp_degree, split_ratio, max_refinements
         Certificate parameters (Table I: 5, 0.3, 10).
+    governor_weight
+        β of the reference governor's offset cost (docs/algorithm.md §7).
+    governor_margin
+        Relative back-off of the QP's bounds while the governor moves the reference, ≥ margin.
+    governor_iterations
+        MAXITER of a tick on which the governor moves the reference (≥ max_iterations).
     """
 
     decay_per_s: float = 5.0
@@ -77,6 +87,9 @@ class ControllerConfig:
     exp_degree: int = 5
     split_ratio: float = 0.3
     max_refinements: int = 10
+    governor_weight: float = 1e4
+    governor_margin: float = 0.25
+    governor_iterations: int = 3
 
     @classmethod
     def from_table(cls, table: dict[str, Any], *, source: str = "<config>") -> ControllerConfig:
@@ -109,6 +122,17 @@ class ControllerConfig:
             ("tolerance", config.tolerance > 0, "must be > 0"),
             ("time_budget_s", config.time_budget_s >= 0, "must be ≥ 0"),
             ("backend", config.backend in ("daqp", "piqp"), "must be 'daqp' or 'piqp'"),
+            ("governor_weight", config.governor_weight > 0, "must be > 0"),
+            (
+                "governor_iterations",
+                config.governor_iterations >= config.max_iterations,
+                "must be ≥ max_iterations",
+            ),
+            (
+                "governor_margin",
+                config.margin <= config.governor_margin < 1,
+                "must lie in [margin, 1)",
+            ),
         ):
             if not ok:
                 raise ValueError(f"{source}: controller.{key}: {what}")
@@ -132,6 +156,8 @@ class Controller:
     time_budget_s
         Per-tick budget, s: no new iteration starts after it (the solution then reports
         ``certified = False``, status ``time_budget``). 0 or None disables.
+    governor_iterations
+        MAXITER on ticks where the governor moves the reference (default ``max_iterations``).
     model
         The vehicle model the problem came from, if any (kept for callers).
     """
@@ -145,6 +171,7 @@ class Controller:
         max_iterations: int = 2,
         n_max: int = 135,
         time_budget_s: float | None = None,
+        governor_iterations: int | None = None,
         model: Any = None,
     ) -> None:
         self.problem = problem
@@ -157,6 +184,7 @@ class Controller:
         self.trim_input = trim
         self.period_s = float(period_s)
         self.max_iterations = int(max_iterations)
+        self.governor_iterations = max(self.max_iterations, int(governor_iterations or 0))
         self.n_max = int(n_max)
         self.time_budget_ns = int(time_budget_s * 1e9) if time_budget_s else None
         self.model = model
@@ -170,6 +198,16 @@ class Controller:
         self.ticks = 0
         self.fallbacks = 0
         self._bad_state = False
+        self._effective: FloatArray | None = None
+        self._no_plan = False
+        self._zero_reference = np.zeros(problem.n_states)
+        # P_s-orthogonal projection onto null(A): the steady state nearest to a state.
+        null = null_space(problem.A)
+        if null.size:
+            gram = null.T @ problem.P_s @ null
+            self._projector = null @ np.linalg.solve(gram, null.T @ problem.P_s)
+        else:
+            self._projector = np.zeros((problem.n_states, problem.n_states))
 
     @classmethod
     def from_config(cls, path: str | os.PathLike[str] | None = None) -> Controller:
@@ -209,6 +247,8 @@ class Controller:
             exp_degree=cfg.exp_degree,
             split_ratio=cfg.split_ratio,
             max_refinements=cfg.max_refinements,
+            governor_weight=cfg.governor_weight,
+            governor_margin=cfg.governor_margin,
         )
         return cls(
             problem,
@@ -217,66 +257,161 @@ class Controller:
             max_iterations=cfg.max_iterations,
             n_max=cfg.n_max,
             time_budget_s=cfg.time_budget_s,
+            governor_iterations=cfg.governor_iterations,
             model=model,
         )
 
     # -- the tick ---------------------------------------------------------------------------
 
     def reset(self) -> None:
-        """Forget the previous solution (e.g. after a long HOLD or a mode change)."""
+        """Forget the previous solution and the governor's reference (e.g. after FAILSAFE)."""
         self._last = None
+        self._effective = None
         self._seed, self._seed_signs = self._initial_times, self._initial_signs
 
-    def step(self, x: ArrayLike, reference: ArrayLike | None = None) -> tuple[FloatArray, Solution]:
+    @property
+    def effective_reference(self) -> FloatArray | None:
+        """The governor's reference of the last certified plan (caller's coordinates)."""
+        return self._effective
+
+    def step(
+        self,
+        x: ArrayLike,
+        reference: ArrayLike | None = None,
+        *,
+        frame: ArrayLike | None = None,
+    ) -> tuple[FloatArray, Solution]:
         """Solve one tick and return ``(input, solution)``.
 
         Parameters
         ----------
         x
-            Current state, ``(n,)``, in the model's coordinates.
+            Current state, ``(n,)``.
         reference
-            Reference state, ``(n,)``; the problem is solved for ``x − reference``. Default 0.
+            Requested reference state, ``(n,)``, in the coordinates of ``x``; default 0. The
+            governor moves an *effective* reference toward it no faster than problem (6) stays
+            feasible and certified (docs/algorithm.md §7); the problem is solved for
+            ``frame·(x − effective)``.
+        frame
+            ``(n, n)`` map from deviations in the caller's coordinates to the model's (e.g. the
+            yaw-fixed rotation); default the identity. References stay constant in the
+            caller's coordinates, so the governor's state survives a rotating frame.
 
         Returns
         -------
         input
             Absolute input to apply now, ``trim_input + ũ(0)``; always finite.
         solution
-            Algorithm 1's solution, or — when it has none (status infeasible or solver error) —
-            the previous solution shifted by the tick with status ``fallback`` and
-            ``fallback_from`` saying why. With no previous solution the fallback input is the
-            trim.
+            A new certified plan; or, when this tick has none, the previous certified plan
+            shifted by the tick (status ``fallback``, ``fallback_from`` saying why; its tail
+            is feasible for all t); with no certified plan at all, this tick's uncertified
+            plan (its ũ(0) respects the QP's bounds, t = 0 being sampled) or the trim.
+            ``requested_reference`` and ``effective_reference`` are set.
         """
         start_ns = time.perf_counter_ns()
-        dev = np.asarray(x, dtype=np.float64)
-        if reference is not None:
-            dev = dev - np.asarray(reference, dtype=np.float64)
+        xs = np.asarray(x, dtype=np.float64)
+        req = self._zero_reference if reference is None else np.asarray(reference, np.float64)
+        T = None if frame is None else np.asarray(frame, dtype=np.float64)
         self.ticks += 1
-        if not np.isfinite(dev).all():
+        if not (np.isfinite(xs).all() and np.isfinite(req).all()) or (
+            T is not None and not np.isfinite(T).all()
+        ):
             # Not a solver failure but bad input: say so once per run of bad ticks, not 100/s.
             if not self._bad_state:
                 logger.warning("state or reference not finite: applying the previous prediction")
             self._bad_state = True
-            return self._fallback(Status.SOLVER_ERROR, start_ns)
+            return self._fallback(Status.SOLVER_ERROR, start_ns, req, None)
         self._bad_state = False
+        eff = self._effective
+        if eff is None:
+            eff = self._nearest_reference(xs, req, T)
+        step = req - eff
+        dev = xs - eff
+        if T is not None:
+            dev = T @ dev
+        direction = None
+        if step.any():
+            direction = step if T is None else T @ step
         deadline = start_ns + self.time_budget_ns if self.time_budget_ns else None
         try:
             solution = self.problem.solve(
                 dev,
+                direction=direction,
                 sample_times=self._seed,
                 warm_signs=self._seed_signs,
-                max_iterations=self.max_iterations,
+                max_iterations=self.governor_iterations
+                if direction is not None
+                else self.max_iterations,
                 n_max=self.n_max,
                 deadline_ns=deadline,
             )
         except Exception:  # a solver bug must not kill the control loop
             logger.exception("Algorithm 1 raised; falling back to the previous prediction")
-            return self._fallback(Status.SOLVER_ERROR, start_ns)
-        if not solution.ok:
-            return self._fallback(solution.status, start_ns)
+            return self._fallback(Status.SOLVER_ERROR, start_ns, req, eff)
+        if not solution.certified:
+            # Once more at κ = 0 with the ordinary back-off (the shifted certified plan is a
+            # candidate of (6) for the reference it was solved for, not always of the QP with
+            # the governor's larger one), continuing the exchange from the instants it reached.
+            try:
+                solution = self.problem.solve(
+                    dev,
+                    sample_times=np.concatenate([self._seed, solution.sample_times]),
+                    max_iterations=self.governor_iterations,
+                    n_max=self.n_max,
+                    deadline_ns=deadline,
+                )
+            except Exception:
+                logger.exception("Algorithm 1 raised; falling back to the previous prediction")
+                return self._fallback(Status.SOLVER_ERROR, start_ns, req, eff)
+            if direction is not None:
+                direction = None
+                solution = dataclasses.replace(solution, fraction=0.0)
+        if not solution.certified:
+            return self._fallback(solution.status, start_ns, req, eff, solution)
+        if direction is not None:
+            kappa = solution.fraction
+            # The last sliver of a step (the QP trades ~1/β of κ against its other costs) is
+            # taken at once: a plan 0.1 mm or 0.1 mrad off its reference is the same plan.
+            remaining = (1.0 - kappa) * step
+            eff = req if np.abs(remaining).max() <= _SNAP else eff + kappa * step
+        shifted_cost = self._shifted_cost()
+        solution = dataclasses.replace(
+            solution,
+            requested_reference=req,
+            effective_reference=eff,
+            shifted_cost=shifted_cost,
+        )
+        self._effective = eff
+        self._no_plan = False
         self._accept(solution)
         u = self.trim_input + solution.input_coefficients @ self.problem.basis.initial_value
         return u, solution
+
+    def _nearest_reference(
+        self, x: FloatArray, req: FloatArray, T: FloatArray | None
+    ) -> FloatArray:
+        """The steady state nearest to ``x`` in the cost metric, along the reference directions.
+
+        The first tick (and the first after :meth:`reset`) has no effective reference; the
+        governor starts from ``req + T⁻¹ Π T (x − req)``, Π the ``P_s``-orthogonal projection
+        onto null(A) (the states any steady state can take with the trim input: for the Flying
+        Platform position and yaw).
+        """
+        dev = x - req
+        if T is not None:
+            dev = T @ dev
+        delta = self._projector @ dev
+        if T is not None:
+            delta = np.linalg.solve(T, delta)
+        return np.asarray(req + delta)
+
+    def _shifted_cost(self) -> float:
+        last = self._last
+        if last is None:
+            return float("nan")
+        s = self.problem.basis.size
+        eta = (last.coefficients.reshape(-1, s) @ self._shift).reshape(-1)
+        return 0.5 * float(eta @ self.problem.H @ eta)
 
     def predicted_input(self, elapsed_s: float) -> FloatArray:
         """Absolute input ``trim + ũ(elapsed_s)`` of the last accepted solution.
@@ -295,6 +430,10 @@ class Controller:
 
     def _accept(self, solution: Solution) -> None:
         self._last = solution
+        self._accept_instants(solution)
+
+    def _accept_instants(self, solution: Solution) -> None:
+        """Seed the next tick with ``solution``'s active instants, shifted by the tick."""
         shifted = solution.active_times - self.period_s
         keep = shifted > 0.0
         if keep.any():
@@ -307,16 +446,37 @@ class Controller:
         self._seed = np.concatenate([self._initial_times, shifted[keep]])
         self._seed_signs = np.concatenate([self._initial_signs, solution.active_signs[keep]])
 
-    def _fallback(self, reason: Status, start_ns: int) -> tuple[FloatArray, Solution]:
+    def _fallback(
+        self,
+        reason: Status,
+        start_ns: int,
+        req: FloatArray,
+        eff: FloatArray | None,
+        solution: Solution | None = None,
+    ) -> tuple[FloatArray, Solution]:
+        """No new certified plan this tick: the previous certified plan, shifted by the tick."""
         self.fallbacks += 1
         elapsed_ns = time.perf_counter_ns() - start_ns
         last = self._last
         if last is None:
-            logger.warning("no solution (%s) and no previous one: applying trim", reason.value)
+            if solution is not None and solution.ok:
+                # Nothing certified yet to fall back on: this tick's plan is the best there is.
+                self._seed = solution.sample_times
+                self._seed_signs = np.zeros(
+                    (solution.sample_times.size, self.problem.n_constraints), dtype=np.int8
+                )
+                u = self.trim_input + solution.input_coefficients @ self.problem.basis.initial_value
+                if np.isfinite(u).all():
+                    return u, dataclasses.replace(
+                        solution, requested_reference=req, effective_reference=eff
+                    )
+            if not self._no_plan:  # once per run of such ticks
+                logger.warning("no solution (%s) and no previous one: applying trim", reason.value)
+            self._no_plan = True
             m, s = self.problem.n_inputs, self.problem.basis.size
             coefficients = np.zeros((self.problem.n_states + m) * s)
             fallback = Solution(
-                status=Status.FALLBACK,
+                status=Status.NO_PLAN,
                 certified=False,
                 converged=False,
                 cost=float("nan"),
@@ -331,12 +491,16 @@ class Controller:
                 basis=self.problem.basis,
                 n_states=self.problem.n_states,
                 fallback_from=reason,
+                fraction=0.0,
+                requested_reference=req,
+                effective_reference=eff,
             )
             return self.trim_input.copy(), fallback
         s = self.problem.basis.size
         shifted = (last.coefficients.reshape(-1, s) @ self._shift).reshape(-1)
-        # This tick solved nothing: no certificate, cost or iterations of its own. (The shifted
-        # tail of a certified prediction does stay within the bounds for all t.)
+        # This tick solved nothing usable: no certificate, cost or iterations of its own. The
+        # shifted tail of a certified prediction stays within the bounds for all t, and it
+        # belongs to the effective reference it was solved for, which therefore stays.
         fallback = dataclasses.replace(
             last,
             status=Status.FALLBACK,
@@ -349,9 +513,21 @@ class Controller:
             coefficients=shifted,
             solve_time_s=elapsed_ns * 1e-9,
             fallback_from=reason,
+            fraction=0.0,
+            requested_reference=req,
+            effective_reference=self._effective,
+            shifted_cost=0.5 * float(shifted @ self.problem.H @ shifted),
         )
-        # The next fallback continues the prediction from here.
-        self._last = dataclasses.replace(last, coefficients=shifted)
+        # The next fallback continues the prediction from here; its active instants shift on.
+        moved = last.active_times - self.period_s
+        keep = moved > 0.0
+        self._last = dataclasses.replace(
+            last,
+            coefficients=shifted,
+            active_times=moved[keep],
+            active_signs=last.active_signs[keep],
+        )
+        self._accept_instants(self._last)
         u = self.trim_input + fallback.input_coefficients @ self.problem.basis.initial_value
         logger.debug("tick %d: %s, applying the shifted prediction", self.ticks, reason.value)
         return u, fallback

@@ -36,7 +36,7 @@ from scipy.linalg import block_diag, cho_factor, cho_solve, null_space, solve_tr
 
 from .basis import LaguerreBasis
 from .certificate import Certificate, CertificateKernel, _candidates
-from .qp import INFINITY, make_backend
+from .qp import INFINITY, QPBackend, make_backend
 
 FloatArray = NDArray[np.float64]
 logger = logging.getLogger(__name__)
@@ -46,6 +46,20 @@ __all__ = ["Problem", "ProblemError", "Solution", "Status"]
 _PROVEN = Certificate(True)
 _NO_TIMES = np.empty(0)
 _NO_SIGNS = np.empty((0, 0), dtype=np.int8)
+
+
+@dataclass(frozen=True, slots=True)
+class _Governor:
+    """The governor's extra unknown κ̂ = √h (κ − κ*), h = (1 + β) dᵀP_s d, so the QP stays a
+    least-distance problem: ``per_unit`` holds the constraint rows' τ-coefficients per unit κ̂;
+    ``box_lower ≤ κ̂ ≤ box_upper`` is ``0 ≤ κ ≤ 1``."""
+
+    direction: FloatArray
+    star: float
+    root: float
+    per_unit: FloatArray
+    box_lower: float
+    box_upper: float
 
 
 class ProblemError(ValueError):
@@ -66,7 +80,10 @@ class Status(StrEnum):
     SOLVER_ERROR = "solver_error"
     """The QP backend failed."""
     FALLBACK = "fallback"
-    """Controller only: no usable solution this tick; the previous prediction is applied."""
+    """Controller only: no new certified plan this tick; the previous certified plan, shifted
+    by the tick, is applied (its tail is feasible for all t)."""
+    NO_PLAN = "no_plan"
+    """Controller only: no certified plan this tick nor before; the trim is applied."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,11 +135,24 @@ class Solution:
     n_states: int = field(repr=False)
     fallback_from: Status | None = None
     """For a controller fallback: the status of the failed solve."""
+    fraction: float = 1.0
+    """Governor step κ ∈ [0, 1] taken toward the requested reference (1 without a governor)."""
+    requested_reference: FloatArray | None = field(default=None, repr=False)
+    """Controller only: the reference asked for, in the caller's coordinates."""
+    effective_reference: FloatArray | None = field(default=None, repr=False)
+    """Controller only: the reference this plan is solved for (the governor's)."""
+    shifted_cost: float = float("nan")
+    """Controller only: J of the previous certified plan shifted by the tick (NaN if none)."""
 
     @property
     def ok(self) -> bool:
         """A solution exists (it may still be uncertified)."""
-        return self.status not in (Status.INFEASIBLE, Status.SOLVER_ERROR, Status.FALLBACK)
+        return self.status not in (
+            Status.INFEASIBLE,
+            Status.SOLVER_ERROR,
+            Status.FALLBACK,
+            Status.NO_PLAN,
+        )
 
     @property
     def state_coefficients(self) -> FloatArray:
@@ -189,6 +219,12 @@ class Problem:
         Relative QP feasibility tolerance (Table I: 1e-5), scaled by the largest finite bound.
     exp_degree, split_ratio, max_refinements
         Certificate parameters of Table I (``n_e`` = 5, 0.3, 10).
+    governor_weight
+        β of the reference governor's offset cost ``½β(1 + 1/β − κ)²·dᵀP_s d`` (:meth:`solve`
+        with ``direction``); large β moves the reference as far as feasibility allows.
+    governor_margin
+        Relative back-off of the QP's bounds while the governor moves the reference (≥
+        ``margin``): input authority kept in reserve for what the model does not predict.
     """
 
     def __init__(
@@ -208,6 +244,8 @@ class Problem:
         exp_degree: int = 5,
         split_ratio: float = 0.3,
         max_refinements: int = 10,
+        governor_weight: float = 1e4,
+        governor_margin: float | None = None,
     ) -> None:
         A_ = _matrix("A", A)
         n = A_.shape[0]
@@ -244,6 +282,11 @@ class Problem:
             raise ProblemError(f"margin: must lie in [0, 1), got {margin}")
         if not tolerance > 0.0:
             raise ProblemError(f"tolerance: must be positive, got {tolerance}")
+        g_margin = margin if governor_margin is None else float(governor_margin)
+        if not margin <= g_margin < 1.0:
+            raise ProblemError(f"governor_margin: must lie in [margin, 1), got {g_margin}")
+        if not governor_weight > 0.0:
+            raise ProblemError(f"governor_weight: must be positive, got {governor_weight}")
 
         self.A, self.B, self.Q, self.R, self.C = A_, B_, Q_, R_, C_
         self.lower, self.upper = lo, hi
@@ -264,6 +307,12 @@ class Problem:
             ]
         )
         self.D = np.vstack([np.zeros((n * s, n)), np.eye(n)])
+        if m * s < n:
+            raise ProblemError(
+                f"basis: s·m = {s}·{m} = {s * m} < n = {n}: (6b) has n(s+1) = {n * (s + 1)} "
+                f"equations for (n+m)s = {(n + m) * s} unknowns; use s ≥ {-(-n // m)} basis "
+                "functions"
+            )
         rank = np.linalg.matrix_rank(self.Aeq)
         if rank < self.Aeq.shape[0]:
             raise ProblemError(
@@ -292,12 +341,19 @@ class Problem:
         shrink = 1.0 - self.margin
         self._qp_lower = np.maximum(lo * shrink, -INFINITY)
         self._qp_upper = np.minimum(hi * shrink, INFINITY)
+        self.governor_weight = float(governor_weight)
+        self.governor_margin = g_margin
+        g_shrink = 1.0 - g_margin
+        self._gov_lower = np.maximum(lo * g_shrink, -INFINITY)
+        self._gov_upper = np.minimum(hi * g_shrink, INFINITY)
+        self._backend_name = backend
         finite = np.abs(np.concatenate([lo, hi]))
         finite = finite[np.isfinite(finite) & (finite > 0)]
         scale = float(finite.max()) if finite.size else 1.0
         self.qp_tolerance = tolerance * scale
         """Absolute QP feasibility tolerance handed to the backend (relative × largest bound)."""
         self.backend = make_backend(backend, self.n_free, tolerance=self.qp_tolerance)
+        self._governor_backend: QPBackend | None = None
         self.kernel = CertificateKernel(
             basis, exp_degree=exp_degree, split_ratio=split_ratio, max_refinements=max_refinements
         )
@@ -313,17 +369,50 @@ class Problem:
         return 0.5 * float(x @ self.P_s @ x)
 
     def _sampled_rows(
-        self, times: FloatArray, base: FloatArray
+        self, times: FloatArray, base: FloatArray, gov: _Governor | None = None
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """QP rows for instants ``times``: ``lower' − o ≤ G ξ ≤ upper' − o``."""
+        """QP rows for instants ``times``: ``lower' − o ≤ G ξ ≤ upper' − o``.
+
+        With a governor the unknowns are ``(ξ, κ̂)``: one more column (the rows' change per
+        unit κ̂) and one last row, the box ``0 ≤ κ ≤ 1``.
+        """
         # τ(t) from its monomial form: 4 array operations instead of the recurrence's dozen; the
         # rounding of large powers only matters where e^{-λt} has made τ negligible.
         tau = (self._tau_mono @ (times**self._powers)) * np.exp(-self.basis.decay * times)
-        G = (tau.T @ self._KN_by_tau).reshape(-1, self.n_free)
+        rows = times.size * self.n_constraints
+        G = (tau.T @ self._KN_by_tau).reshape(rows, self.n_free)
         offset = (base @ tau).T  # (N, n_c), instant-major like G
-        lower = (self._qp_lower - offset).reshape(-1)
-        upper = (self._qp_upper - offset).reshape(-1)
-        return G, lower, upper
+        if gov is None:
+            lower = (self._qp_lower - offset).reshape(-1)
+            upper = (self._qp_upper - offset).reshape(-1)
+            return G, lower, upper
+        G_aug = np.zeros((rows + 1, self.n_free + 1))
+        G_aug[:rows, : self.n_free] = G
+        G_aug[:rows, self.n_free] = (gov.per_unit @ tau).T.reshape(-1)
+        G_aug[rows, self.n_free] = 1.0
+        lower = np.append((self._gov_lower - offset).reshape(-1), gov.box_lower)
+        upper = np.append((self._gov_upper - offset).reshape(-1), gov.box_upper)
+        return G_aug, lower, upper
+
+    def _governor(self, x: FloatArray, direction: ArrayLike | None) -> _Governor | None:
+        """The governor's variable for reference step ``direction`` (None: no step to take)."""
+        if direction is None:
+            return None
+        d = np.asarray(direction, dtype=np.float64).reshape(-1)
+        if d.shape != (self.n_states,) or not np.isfinite(d).all():
+            raise ProblemError(f"direction: must be a finite vector of {self.n_states} states")
+        Pd = self.P_s @ d
+        q_dd = float(d @ Pd)
+        if not q_dd > 1e-18:
+            return None
+        beta = self.governor_weight
+        h = (1.0 + beta) * q_dd
+        root = np.sqrt(h)
+        # Offset cost ½β·dᵀP_s d·(1 + 1/β − κ)²: its target just past 1 makes κ* = 1 from rest
+        # at the effective reference, so an admissible step is taken whole.
+        star = 1.0 + float(x @ Pd) / h
+        base_d = (self._KF @ d).reshape(self.n_constraints, self.basis.size)
+        return _Governor(d, star, root, -base_d / root, -root * star, root * (1.0 - star))
 
     # -- Algorithm 1 ------------------------------------------------------------------------
 
@@ -331,18 +420,30 @@ class Problem:
         self,
         x0: ArrayLike,
         *,
+        direction: ArrayLike | None = None,
         sample_times: Sequence[float] | FloatArray | None = None,
         warm_signs: NDArray[np.int8] | None = None,
         max_iterations: int = 2,
         n_max: int = 135,
         deadline_ns: int | None = None,
     ) -> Solution:
-        """Algorithm 1: iterative constraint sampling for initial state ``x0``.
+        r"""Algorithm 1: iterative constraint sampling for initial state ``x0``.
 
         Parameters
         ----------
         x0
-            Initial state (deviation), shape ``(n,)``.
+            Initial state (deviation from the current effective reference), shape ``(n,)``.
+        direction
+            Reference governor (docs/algorithm.md §7): the step ``d`` from the current
+            effective reference to the requested one. The problem is then solved jointly for
+            the fraction κ ∈ [0, 1] of the step and the trajectory from ``x0 − κd``,
+
+            .. math::
+                \min_{κ, ξ} \; J(x_0 − κd, ξ) + \tfrac12 β (1 + β^{-1} − κ)^2 dᵀP_s d,
+
+            with the QP's bounds backed off by ``governor_margin``; κ is
+            :attr:`Solution.fraction` and the solution's trajectories are deviations from
+            the moved reference. None or 0: no governor (κ = 1, nothing to move).
         sample_times
             Initial instants ``I_0``, s (default: eq. (27)); the controller passes the previous
             tick's instants shifted by the tick.
@@ -382,31 +483,78 @@ class Problem:
             times = np.asarray(sample_times, dtype=np.float64)[:n_max]
             signs = np.array(warm_signs, dtype=np.int8)[: times.size].reshape(-1)  # a copy
 
-        base = (self._KF @ x).reshape(n_c, s)
-        cost0 = self.unconstrained_cost(x)
-        xi = np.zeros(self.n_free)
+        gov = self._governor(x, direction)
+        box_sign = np.zeros(1 if gov is not None else 0, dtype=np.int8)
+        kappa = 1.0
+        if gov is not None:
+            kappa = gov.star
+            x_eff = x - kappa * gov.direction
+            backend = self._governor_backend
+            if backend is None:
+                backend = make_backend(
+                    self._backend_name, self.n_free + 1, tolerance=self.qp_tolerance
+                )
+                self._governor_backend = backend
+        else:
+            x_eff, backend = x, self.backend
+        base = (self._KF @ x_eff).reshape(n_c, s)
         history: list[float] = []
         status = Status.UNCERTIFIED
         certificate: Certificate | None = None
         converged = False
         iterations = 0
-        if self.kernel.hull_check(base, self.lower, self.upper).all():
+        xi = np.zeros(self.n_free)
+        if (gov is None or 0.0 <= kappa <= 1.0) and self.kernel.hull_check(
+            base, self.lower, self.upper
+        ).all():
             # The unconstrained optimum is proven feasible for all t: it is the optimum of (6)
             # and, being feasible at every instant, the solution of (9) on I_0 too.
-            history.append(cost0)
+            history.append(self.unconstrained_cost(x_eff))
             signs[:] = 0
             return self._solution(
-                Status.CERTIFIED, True, x, xi, 1, times, signs, history, _PROVEN, start_ns
+                Status.CERTIFIED,
+                True,
+                x_eff,
+                xi,
+                1,
+                times,
+                signs,
+                history,
+                _PROVEN,
+                start_ns,
+                kappa,
+            )
+        if self.n_free == 0 and gov is None:
+            # No freedom left: F x0 is the only trajectory; it holds or (6) is infeasible.
+            certificate, _ = self._check(base)
+            if certificate.satisfied is False:
+                return self._failed(Status.INFEASIBLE, 1, times, [], start_ns)
+            status = Status.CERTIFIED if certificate.satisfied else Status.UNCERTIFIED
+            history.append(self.unconstrained_cost(x))
+            return self._solution(
+                status,
+                status is Status.CERTIFIED,
+                x,
+                xi,
+                1,
+                times,
+                signs,
+                history,
+                certificate,
+                start_ns,
+                kappa,
             )
         while True:
             iterations += 1
-            G, qlo, qhi = self._sampled_rows(times, base)
+            G, qlo, qhi = self._sampled_rows(times, base, gov)
             if iterations == 1 and np.all(qlo <= 0.0) and np.all(qhi >= 0.0):
-                # ξ = 0, the unconstrained minimiser, is feasible: it solves (9) exactly.
+                # The unconstrained minimiser is feasible: it solves (9) exactly.
                 xi = np.zeros(self.n_free)
-                signs = np.zeros(G.shape[0], dtype=np.int8)
+                signs = np.zeros(times.size * n_c, dtype=np.int8)
+                coeffs = base
+                x_now = x_eff
             else:
-                result = self.backend.solve(G, qlo, qhi, signs)
+                result = backend.solve(G, qlo, qhi, np.concatenate([signs, box_sign]))
                 if result.x is None:
                     status = (
                         Status.INFEASIBLE if result.status == "infeasible" else Status.SOLVER_ERROR
@@ -414,10 +562,18 @@ class Problem:
                     return self._failed(status, iterations, times, history, start_ns)
                 if not np.isfinite(result.x).all():
                     return self._failed(Status.SOLVER_ERROR, iterations, times, history, start_ns)
-                xi, signs = result.x, result.signs
-            history.append(cost0 + 0.5 * float(xi @ xi))
-            coeffs = base + (self._KN @ xi).reshape(n_c, s)
-            certificate, new = self._check(coeffs)
+                xi = result.x[: self.n_free]
+                signs = result.signs[: times.size * n_c]
+                coeffs = base + (self._KN @ xi).reshape(n_c, s)
+                x_now = x_eff
+                if gov is not None:
+                    step = float(result.x[self.n_free])
+                    box_sign = result.signs[times.size * n_c :]
+                    kappa = min(1.0, max(0.0, gov.star + step / gov.root))
+                    coeffs = coeffs + step * gov.per_unit
+                    x_now = x - kappa * gov.direction
+            history.append(self.unconstrained_cost(x_now) + 0.5 * float(xi @ xi))
+            certificate, new = self._check(coeffs, governed=gov is not None)
             if certificate.satisfied is True:
                 status, converged = Status.CERTIFIED, True
                 break
@@ -450,7 +606,17 @@ class Problem:
             signs = np.concatenate([by_instant.reshape(-1), np.zeros(new.size * n_c, np.int8)])
 
         return self._solution(
-            status, converged, x, xi, iterations, times, signs, history, certificate, start_ns
+            status,
+            converged,
+            x_now,
+            xi,
+            iterations,
+            times,
+            signs,
+            history,
+            certificate,
+            start_ns,
+            kappa,
         )
 
     def _solution(
@@ -465,6 +631,7 @@ class Problem:
         history: list[float],
         certificate: Certificate | None,
         start_ns: int,
+        fraction: float = 1.0,
     ) -> Solution:
         eta = self.F @ x + self.N @ xi
         if signs.any():
@@ -490,9 +657,12 @@ class Problem:
             certificate=certificate,
             basis=self.basis,
             n_states=self.n_states,
+            fraction=fraction,
         )
 
-    def _check(self, coeffs: FloatArray) -> tuple[Certificate, FloatArray]:
+    def _check(
+        self, coeffs: FloatArray, *, governed: bool = False
+    ) -> tuple[Certificate, FloatArray]:
         """Certificate of the true bounds and the instants that violate the QP's bounds.
 
         The cheap unrefined hull test runs first. If it fails, the exact stationary points are
@@ -506,7 +676,10 @@ class Problem:
         c = coeffs[rows]
         t, f = _candidates(self.basis, c)
         lo, hi = self.lower[rows, None], self.upper[rows, None]
-        qlo, qhi = self._qp_lower[rows, None], self._qp_upper[rows, None]
+        if governed:
+            qlo, qhi = self._gov_lower[rows, None], self._gov_upper[rows, None]
+        else:
+            qlo, qhi = self._qp_lower[rows, None], self._qp_upper[rows, None]
         new = np.unique(t[(f > qhi) | (f < qlo)])
         excess = np.maximum(f - hi, lo - f)
         if (excess > 0.0).any():

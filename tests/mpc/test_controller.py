@@ -39,19 +39,19 @@ def test_step_returns_trim_plus_first_input() -> None:
 def test_fallback_uses_the_shifted_prediction() -> None:
     ctrl = small_controller()
     _, first = ctrl.step(np.array([0.2, 0.0]))
-    u, sol = ctrl.step(np.array([500.0, 0.0]))  # (9) infeasible with |u| ≤ 1, s = 5, λ = 5
+    u, sol = ctrl.step(np.array([0.0, 500.0]))  # (9) infeasible with |u| ≤ 1, s = 5, λ = 5
     assert sol.status is Status.FALLBACK and sol.fallback_from is Status.INFEASIBLE
     assert not sol.certified and sol.iterations == 0 and np.isnan(sol.cost)  # nothing solved
     np.testing.assert_allclose(u, 0.25 + first.input(0.01), atol=1e-12)
-    u2, _ = ctrl.step(np.array([500.0, 0.0]))
+    u2, _ = ctrl.step(np.array([0.0, 500.0]))
     np.testing.assert_allclose(u2, 0.25 + first.input(0.02), atol=1e-12)
     assert ctrl.fallbacks == 2 and np.isfinite(u2).all()
 
 
 def test_fallback_without_history_is_trim() -> None:
     ctrl = small_controller()
-    u, sol = ctrl.step(np.array([500.0, 0.0]))
-    assert sol.status is Status.FALLBACK
+    u, sol = ctrl.step(np.array([0.0, 500.0]))
+    assert sol.status is Status.NO_PLAN
     np.testing.assert_array_equal(u, [0.25])
 
 
@@ -86,15 +86,20 @@ def test_warm_start_shifts_active_instants(platform: Controller) -> None:
 def test_time_budget_stops_early() -> None:
     x = np.zeros(12)
     x[0], x[4] = 1.0, 1.0
-    free = Controller.for_model(FlyingPlatform(), ControllerConfig(max_iterations=20))
+    config = ControllerConfig(max_iterations=20, governor_iterations=20)
+    free = Controller.for_model(FlyingPlatform(), config)
+    free.step(np.zeros(12))  # at the reference: the governor has nothing left to move
     _, unbounded = free.step(x)
     assert unbounded.iterations >= 2 and unbounded.certified  # needs more than one QP
-    ctrl = Controller.for_model(FlyingPlatform(), ControllerConfig(max_iterations=20))
+    ctrl = Controller.for_model(FlyingPlatform(), config)
+    ctrl.step(np.zeros(12))
     ctrl.time_budget_ns = 1  # the deadline has passed once the first QP is solved
     u, sol = ctrl.step(x)
-    assert sol.status is Status.TIME_BUDGET
-    assert sol.iterations == 1 and not sol.certified
-    assert np.isfinite(u).all()
+    # No certified plan this tick: the previous one, shifted, is applied.
+    assert sol.status is Status.FALLBACK and sol.fallback_from is Status.TIME_BUDGET
+    assert not sol.certified and np.isfinite(u).all()
+    stopped = ctrl.problem.solve(x, max_iterations=20, deadline_ns=1)
+    assert stopped.status is Status.TIME_BUDGET and stopped.iterations == 1
 
 
 def test_closed_loop_recovers_within_bounds(platform: Controller) -> None:
