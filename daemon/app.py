@@ -53,8 +53,11 @@ from daemon.state import (
     MSG_ODOMETRY,
     StateEstimator,
     deviation_yaw_fixed,
+    state_vector,
+    wrap_pi,
+    yaw_fixed_frame,
 )
-from daemon.supervisor import Mode, Supervisor, Transition
+from daemon.supervisor import EventLimiter, Mode, Plausibility, Supervisor, Transition
 from daemon.transport import SerialTransport
 
 logger = logging.getLogger(__name__)
@@ -87,6 +90,7 @@ STATUS_CODES = {
     "solver_error": 4,
     "fallback": 5,
     "hold": 6,
+    "no_plan": 7,
 }
 
 
@@ -200,9 +204,10 @@ class Daemon:
             max_queued_bytes=cfg.link.write_queue_bytes,
         )
         self.estimator = StateEstimator(mc.state_source)
-        self.supervisor = Supervisor(
-            state_stale_s=cfg.supervisor.state_stale_s, hold_max_s=cfg.supervisor.hold_max_s
-        )
+        self.supervisor = Supervisor.from_config(cfg.supervisor)
+        self.plausibility = Plausibility.from_config(cfg.supervisor)
+        self._events = EventLimiter(min_interval_s=1.0)
+        self._plan_certified = False
         self.lockstep = cfg.loop.lockstep
         self.ticker: DeadlineScheduler | LockstepTicker = (
             LockstepTicker(cfg.supervisor.state_stale_s)
@@ -246,6 +251,9 @@ class Daemon:
         self._timesync_sent_ns = 0
         # Control state.
         self._x = np.zeros(12)
+        self._x_ref = np.zeros(12)
+        self._state_vec = np.zeros(12)
+        self._frame = np.eye(12)
         self._last_good_s = -math.inf
         self._controller_ok = True
         self._streaming_since_s = math.nan
@@ -447,7 +455,10 @@ class Daemon:
         if new == self.setpoint:
             return
         self.setpoint = new
+        yaw_prev = float(self._ref_vec[8])
         self._ref_vec = self.setpoint.as_vector()
+        # Unwrapped: a set-point yaw from 3.1 to −3.1 rad is a small turn for the governor.
+        self._ref_vec[8] = yaw_prev + wrap_pi(self.setpoint.yaw_rad - yaw_prev)
         logger.info("new set-point %s yaw %.3f rad", pos, self.setpoint.yaw_rad)
         self._send_statustext(6, f"ihmpcd: setpoint {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f}")
 
@@ -515,11 +526,24 @@ class Daemon:
         state = est.latest
         age = None if state is None else now - state.t_rx_s
         sup = self.supervisor
+        fresh = state is not None and sup.is_fresh(age)
+        implausible = None
+        if fresh:
+            assert state is not None
+            deviation_yaw_fixed(state, self.setpoint.position_ned_m, self._ref_vec[8], out=self._x)
+            implausible = self.plausibility.check(self._x)
         tr = sup.update(
-            now, link_up=self.link_up(now), state_age_s=age, controller_ok=self._controller_ok
+            now,
+            link_up=self.link_up(now),
+            state_age_s=age,
+            controller_ok=self._controller_ok,
+            plan_certified=self._plan_certified,
+            implausible=implausible,
         )
         if tr is not None:
             self._on_transition(tr)
+        elif self._events.due(now):
+            self._announce(sup.mode, sup.reason, now)
         mode = sup.mode
         row = self.recorder.next_row()
         status_code = 255
@@ -529,27 +553,35 @@ class Daemon:
         iterations = 0
         certified = False
         u = None
+        eff_ref = None
+        self._plan_certified = False
+        # The controller runs on every valid state, FAILSAFE included (nothing is sent there),
+        # so that a certified plan can bring the supervisor back to ACTIVE.
+        if fresh and implausible is None and mode is not Mode.WAIT_LINK:
+            assert state is not None
+            state_vector(state, self._state_vec)
+            yaw_fixed_frame(self._state_vec, self._ref_vec[8], self._x_ref, self._frame)
+            try:
+                u, sol = self.ctrl.step(self._x_ref, self._ref_vec, frame=self._frame)
+            except Exception:
+                self.controller_errors += 1
+                self._controller_ok = False
+                if self.controller_errors <= 10 or self.controller_errors % 1000 == 0:
+                    logger.exception("controller step raised (%d)", self.controller_errors)
+            else:
+                self._controller_ok = True
+                self._last_good_s = now
+                st = sol.status
+                status_code = STATUS_CODES.get(getattr(st, "value", str(st)), 254)
+                cost = float(sol.cost)
+                solve_s = float(sol.solve_time_s)
+                iterations = int(sol.iterations)
+                certified = bool(sol.certified)
+                self._plan_certified = certified
+                eff_ref = sol.effective_reference
+        if not sup.outputs_enabled:
+            u = None  # computed only to see whether a certified plan is back
         if sup.outputs_enabled:
-            if state is not None and sup.is_fresh(age):
-                deviation_yaw_fixed(
-                    state, self.setpoint.position_ned_m, self.setpoint.yaw_rad, out=self._x
-                )
-                try:
-                    u, sol = self.ctrl.step(self._x)
-                except Exception:
-                    self.controller_errors += 1
-                    self._controller_ok = False
-                    if self.controller_errors <= 10 or self.controller_errors % 1000 == 0:
-                        logger.exception("controller step raised (%d)", self.controller_errors)
-                else:
-                    self._controller_ok = True
-                    self._last_good_s = now
-                    st = sol.status
-                    status_code = STATUS_CODES.get(getattr(st, "value", str(st)), 254)
-                    cost = float(sol.cost)
-                    solve_s = float(sol.solve_time_s)
-                    iterations = int(sol.iterations)
-                    certified = bool(sol.certified)
             if u is None and math.isfinite(self._last_good_s):
                 try:
                     u = self.ctrl.predicted_input(now - self._last_good_s)
@@ -606,6 +638,7 @@ class Daemon:
             row["state"] = math.nan
             row["x"] = math.nan
         row["reference"] = self._ref_vec
+        row["effective_reference"] = math.nan if eff_ref is None else eff_ref
         servo_age = math.nan
         if self.can is not None:
             servo_age = self.can.node.status_into(
@@ -653,11 +686,21 @@ class Daemon:
             ok = self._send(msg) and ok
         return ok
 
+    def _announce(self, mode: Mode, reason: str, now_s: float, old: Mode | None = None) -> None:
+        """One log line and one STATUSTEXT, at most one per limiter interval; what a flood
+        hid is counted in the next one (and a last one follows once the flood ends)."""
+        if not self._events.allow(now_s):
+            return
+        extra = self._events.suffix()
+        level = logging.WARNING if mode in (Mode.HOLD, Mode.FAILSAFE) else logging.INFO
+        came = f"{old.name} -> " if old is not None else "now "
+        logger.log(level, "supervisor %s%s: %s%s", came, mode.name, reason, extra)
+        text = f"ihmpcd {mode.name}: {reason}"
+        self._send_statustext(_SEVERITY[mode], text[: 50 - len(extra)] + extra)
+
     def _on_transition(self, tr: Transition) -> None:
         self.transitions.append(tr)
-        level = logging.WARNING if tr.new in (Mode.HOLD, Mode.FAILSAFE) else logging.INFO
-        logger.log(level, "supervisor %s -> %s: %s", tr.old.name, tr.new.name, tr.reason)
-        self._send_statustext(_SEVERITY[tr.new], f"ihmpcd {tr.new.name}: {tr.reason}")
+        self._announce(tr.new, tr.reason, tr.t_s, tr.old)
         if tr.new is Mode.ACTIVE and not self._ready_sent:
             self._ready_sent = True
             self.notifier.ready("link and state up: ACTIVE")

@@ -139,11 +139,24 @@ class MavlinkConfig:
 
 @dataclass(frozen=True, slots=True)
 class SupervisorConfig:
-    """``[supervisor]``: staleness and hold limits."""
+    """``[supervisor]``: staleness, plan and hold limits, the plausibility box."""
 
     state_stale_s: float = _f(0.035, _number(0.001, 1.0), "state older than this is stale, s")
     hold_max_s: float = _f(0.3, _number(0.0, 0.9), "longest HOLD before FAILSAFE, s")
     link_timeout_s: float = _f(3.0, _number(0.1, 60.0), "no autopilot HEARTBEAT: link down, s")
+    plan_timeout_s: float = _f(
+        0.035, _number(0.0, 1.0, open_lo=True), "no new certified plan this long: HOLD, s"
+    )
+    max_position_error_m: float = _f(
+        20.0, _number(0.0, 1000.0, open_lo=True), "plausible: norm of position − set-point, m"
+    )
+    max_speed_m_s: float = _f(5.0, _number(0.0, 100.0, open_lo=True), "plausible: speed, m/s")
+    max_tilt_rad: float = _f(
+        0.6, _number(0.0, math.pi, open_lo=True), "plausible: largest roll or pitch magnitude, rad"
+    )
+    max_rate_rad_s: float = _f(
+        4.0, _number(0.0, 100.0, open_lo=True), "plausible: norm of body rates, rad/s"
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -284,7 +297,9 @@ class DaemonConfig:
             current = getattr(self, name)
             raw = {k: v for k, v in keys.items() if v is not None}
             changes[name] = _build(f"{self.path} (command line)", name, _TABLES[name], raw, current)
-        return dataclasses.replace(self, **changes)
+        cfg = dataclasses.replace(self, **changes)
+        _cross_check_tables(f"{self.path} (command line)", cfg)
+        return cfg
 
 
 def _build(where: str, name: str, cls: type[Any], raw: Mapping[str, Any], base: Any = None) -> Any:
@@ -324,6 +339,17 @@ def _cross_check(where: str, name: str, obj: Any) -> None:
     del name
 
 
+def _cross_check_tables(where: str, cfg: DaemonConfig) -> None:
+    lo, hi = cfg.reference.box_min_ned_m, cfg.reference.box_max_ned_m
+    diagonal_m = math.dist(lo, hi)
+    if cfg.supervisor.max_position_error_m < diagonal_m:
+        raise ConfigError(
+            f"{where}: supervisor.max_position_error_m: {cfg.supervisor.max_position_error_m:g}"
+            f" is less than the diagonal of the reference box ({diagonal_m:.2f} m):"
+            " an accepted set-point would be an implausible state"
+        )
+
+
 def parse_config(text: str, path: Path | str = "<string>") -> DaemonConfig:
     """Validate TOML text.
 
@@ -356,9 +382,11 @@ def parse_config(text: str, path: Path | str = "<string>") -> DaemonConfig:
     for name in _FOREIGN_TABLES:
         if name not in doc:
             raise ConfigError(f"{where}: {name}: missing table (the controller needs it)")
-    return DaemonConfig(
+    cfg = DaemonConfig(
         path=Path(path), vehicle=doc["vehicle"], controller=doc["controller"], **tables
     )
+    _cross_check_tables(where, cfg)
+    return cfg
 
 
 def load_config(path: Path | str) -> DaemonConfig:

@@ -70,7 +70,8 @@ TICK_DTYPE = np.dtype(
         ("cost", "<f8"),  # QP cost
         ("state", "<f8", (12,)),  # absolute: NED pos m, NED vel m/s, roll pitch yaw rad, FRD rates
         ("x", "<f8", (12,)),  # deviation fed to the controller, yaw-fixed frame
-        ("reference", "<f8", (12,)),  # absolute reference, same layout as state
+        ("reference", "<f8", (12,)),  # requested reference, absolute, same layout as state
+        ("effective_reference", "<f8", (12,)),  # the governor's reference of the plan applied
         ("u", "<f8", (9,)),  # thrust vectors T1, T2, T3 (body), N, after the clamp
         ("actuators", "<f4", (16,)),  # SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, −1..1
         # DroneCAN status (output = can; NaN with MAVLink output or before the first status).
@@ -88,6 +89,9 @@ RECORD_SIZE = TICK_DTYPE.itemsize
 #: Fields added after format 1's first dtype (the CAN status, issue 6): a log written before
 #: them reads with these set to NaN (:func:`read_tick_log`).
 CAN_STATUS_FIELDS = ("esc_rpm", "esc_current_a", "esc_age_s", "servo_position_rad", "servo_age_s")
+
+#: Added with the reference governor (issue 9); NaN in older logs.
+GOVERNOR_FIELDS = ("effective_reference",)
 
 
 @dataclass(frozen=True, slots=True)

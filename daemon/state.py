@@ -156,6 +156,53 @@ def deviation_yaw_fixed(
     return x
 
 
+def state_vector(state: VehicleState, out: npt.NDArray[np.float64]) -> None:
+    """Fill ``out`` (12,) with the absolute state: NED position m, NED velocity m/s, roll,
+    pitch, yaw rad, FRD rates rad/s (the tick log's ``state`` layout)."""
+    out[0:3] = state.position_ned_m
+    out[3:6] = state.velocity_ned_m_s
+    out[6:9] = state.euler_rad
+    out[9:12] = state.rates_frd_rad_s
+
+
+def yaw_fixed_frame(
+    state_abs: npt.NDArray[np.float64],
+    reference_yaw_rad: float,
+    x_out: npt.NDArray[np.float64],
+    frame_out: npt.NDArray[np.float64],
+) -> None:
+    """The state in the references' coordinates and the map of deviations to the model's.
+
+    The controller's governor keeps its effective reference in coordinates where references
+    are constant (NED position, unwrapped yaw); the model wants deviations in the yaw-fixed
+    frame. So ``x_out`` is ``state_abs`` with yaw ``ψ_ref + wrap(ψ − ψ_ref)``, and
+    ``frame_out`` is the identity but for ``R_z(ψ)ᵀ`` on the position and velocity blocks:
+    ``frame_out @ (x_out − r)`` equals :func:`deviation_yaw_fixed` for a reference ``r`` with
+    yaw ``ψ_ref``.
+
+    Parameters
+    ----------
+    state_abs : ndarray (12,)
+        Absolute state, :func:`state_vector`'s layout.
+    reference_yaw_rad : float
+        The requested yaw (unwrapped by the caller), rad.
+    x_out : ndarray (12,)
+        Filled with the state.
+    frame_out : ndarray (12, 12)
+        Filled with the frame map (entries outside the two rotation blocks are left as they
+        are: start from the identity).
+    """
+    yaw = float(state_abs[8])
+    c, s = math.cos(yaw), math.sin(yaw)
+    x_out[:] = state_abs
+    x_out[8] = reference_yaw_rad + wrap_pi(yaw - reference_yaw_rad)
+    for k in (0, 3):
+        frame_out[k, k] = c
+        frame_out[k, k + 1] = s
+        frame_out[k + 1, k] = -s
+        frame_out[k + 1, k + 1] = c
+
+
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 

@@ -87,18 +87,18 @@ def test_disabled_is_noop() -> None:
 
 
 def test_old_format_tick_logs_still_read(tmp_path: Path) -> None:
-    """A log written before the CAN status fields (the golden logs are) reads, CRCs and all."""
-    from daemon.recorder import CAN_STATUS_FIELDS, TICK_DTYPE
+    """A log written before the CAN status fields reads, CRCs and all."""
+    from daemon.recorder import CAN_STATUS_FIELDS, GOVERNOR_FIELDS, TICK_DTYPE
 
-    golden = Path(__file__).parents[1] / "data" / "golden" / "hover" / "ticks.ihtl"
-    log = read_tick_log(golden)
+    old_log = Path(__file__).parents[1] / "data" / "old_format" / "hover_before_can.ihtl"
+    log = read_tick_log(old_log)
     assert log.ignored_bytes == 0 and len(log.records) > 200
-    assert log.missing_fields == CAN_STATUS_FIELDS
+    assert set(log.missing_fields) == {*CAN_STATUS_FIELDS, *GOVERNOR_FIELDS}
     assert log.records.dtype != TICK_DTYPE  # byte for byte what was written
     cur = log.current_records()
     assert cur.dtype == TICK_DTYPE
     assert np.array_equal(cur["u"], log.records["u"], equal_nan=True)
-    for name in CAN_STATUS_FIELDS:
+    for name in (*CAN_STATUS_FIELDS, *GOVERNOR_FIELDS):
         assert np.isnan(cur[name]).all()
     # The same with a file written here with the old layout.
     rec = Recorder(tmp_path, header={"period_s": 0.01}, ring_size=16)
