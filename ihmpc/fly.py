@@ -72,7 +72,9 @@ class FlightSpec:
     Attributes
     ----------
     scenario : str
-        A name of ``sitl.scenarios.SCENARIOS``.
+        A name of ``sitl.scenarios.SCENARIOS``, or a path to a scenario file (anything ending
+        in ``.toml``, or an existing file; ``sitl.scenario_file``). A relative path is resolved
+        against the current directory before it is handed to the SITL.
     lockstep : bool
         Lockstep clock (the SITL waits for each setpoint; as fast as the daemon goes) instead
         of real time.
@@ -286,10 +288,11 @@ def _tick_on_state(spec: FlightSpec) -> bool:
     return spec.lockstep if spec.tick_on_state is None else spec.tick_on_state
 
 
-def _default_duration(scenario: str) -> float:
-    from sitl.scenarios import get_scenario
+def _sitl_scenario(scenario: str) -> str:
+    """``--scenario`` for the SITL, which runs in the repository: a file as an absolute path."""
+    from sitl.scenarios import SCENARIOS
 
-    return float(get_scenario(scenario).duration_s)
+    return scenario if scenario in SCENARIOS else str(Path(scenario).resolve())
 
 
 def fly(
@@ -319,17 +322,18 @@ def fly(
     FlightError
         A program failed to start or exited early, OFFBOARD did not engage, or a timeout.
     """
-    from sitl.scenarios import get_scenario
+    from sitl.scenario_file import ScenarioError, resolve_scenario
 
     try:
-        get_scenario(spec.scenario)
-    except KeyError as exc:
-        raise FlightError(str(exc.args[0])) from None
+        scenario = resolve_scenario(spec.scenario)
+    except ScenarioError as exc:
+        raise FlightError(str(exc)) from None
     if spec.output not in OUTPUTS:
         raise FlightError(f"output {spec.output!r}: not one of {', '.join(OUTPUTS)}")
-    duration = spec.duration_s if spec.duration_s is not None else _default_duration(spec.scenario)
+    duration = spec.duration_s if spec.duration_s is not None else scenario.duration_s
     if not duration > 0:
         raise FlightError("duration must be > 0 s")
+    log_dir = log_dir.resolve()  # both programs run in the repository, not in our directory
     log_dir.mkdir(parents=True, exist_ok=True)
     for stale in (*log_dir.glob("*.ihtl"), *log_dir.glob("*.tlog"), *log_dir.glob("ihmpcd-*.log")):
         stale.unlink()  # one flight per folder: the readers take the only tick log
@@ -344,9 +348,9 @@ def fly(
         else ["--output", "can", "--can-interface", "slcan", "--can-channel", str(can_link)]
     )
     sitl_cmd = [
-        python, "-m", "sitl", "--link", str(link), "--config", str(spec.config),
-        "--scenario", spec.scenario, "--duration", repr(duration), "--seed", str(spec.seed),
-        "--log-dir", str(log_dir),
+        python, "-m", "sitl", "--link", str(link), "--config", str(spec.config.resolve()),
+        "--scenario", _sitl_scenario(spec.scenario), "--duration", repr(duration),
+        "--seed", str(spec.seed), "--log-dir", str(log_dir),
         # Real time: the SITL's own --engage-timeout restarts its real-time clock anchor once
         # OFFBOARD engages (sitl/__main__.py runs the runner twice; RealTimeRunner.run takes
         # t0 = now each time), which freezes the sim for engage-timeout s of wall time. So in

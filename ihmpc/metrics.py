@@ -33,10 +33,12 @@ logger = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 __all__ = [
+    "REACH_THRESHOLD_M",
     "RECOVERY_THRESHOLD_M",
     "SETTLE_S",
     "Bounds",
     "Percentiles",
+    "SetpointReach",
     "Summary",
     "format_summary",
     "summarize",
@@ -47,6 +49,9 @@ SETTLE_S = 2.0
 disturbance that is not part of the settled hover, s."""
 RECOVERY_THRESHOLD_M = 0.05
 """Position error below which the vehicle counts as recovered, m."""
+REACH_THRESHOLD_M = 0.05
+"""Distance to a set-point within which (and staying within until the next one) the vehicle
+has reached it, m."""
 ACTIVE_MODE = 2  # daemon.supervisor.Mode.ACTIVE
 
 _POSITION = ("x_ned_m", "y_ned_m", "z_ned_m")
@@ -88,6 +93,40 @@ class Percentiles:
 
 def _json_float(v: float) -> float | None:
     return None if not math.isfinite(v) else float(v)
+
+
+@dataclass(frozen=True)
+class SetpointReach:
+    """One set-point event of the flight and how long the vehicle took to reach it.
+
+    Attributes
+    ----------
+    t_s : float
+        Scenario time from which the set-point is in force, s (0 for the start set-point; else
+        the first truth row that shows it, so to the log's 10 ms).
+    position_ned_m : tuple of 3 float
+        The set-point, NED, m.
+    yaw_rad : float
+        Its yaw, rad (a change of yaw alone is an event too; reaching it counts position only).
+    time_to_reach_s : float or None
+        From ``t_s`` until the vehicle comes within :data:`REACH_THRESHOLD_M` of the set-point
+        and stays within it until the next set-point event (or the end), s; None if it never
+        does.
+    """
+
+    t_s: float
+    position_ned_m: tuple[float, float, float]
+    yaw_rad: float
+    time_to_reach_s: float | None
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"t_s", "position_ned_m", "yaw_rad", "time_to_reach_s"}``."""
+        return {
+            "t_s": self.t_s,
+            "position_ned_m": list(self.position_ned_m),
+            "yaw_rad": self.yaw_rad,
+            "time_to_reach_s": self.time_to_reach_s,
+        }
 
 
 @dataclass(frozen=True)
@@ -177,6 +216,8 @@ class Summary:
     statuses: dict[str, int] = field(default_factory=dict)
     clock: str = ""
     output: str = "mavlink"
+    final_position_error_m: float = math.nan
+    setpoints: tuple[SetpointReach, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """The JSON object (the issue's keys first)."""
@@ -207,6 +248,8 @@ class Summary:
             "statuses": dict(self.statuses),
             "clock": self.clock,
             "output": self.output,
+            "final_position_error_m": num(self.final_position_error_m),
+            "setpoints": [sp.to_json() for sp in self.setpoints],
         }
 
 
@@ -292,6 +335,34 @@ def _truth_figures(
     )
 
 
+def _setpoint_figures(truth: Truth) -> tuple[float, tuple[SetpointReach, ...]]:
+    """``final_position_error_m`` and the set-point events, over every truth row with a
+    scenario time (engagement to the end of the run, whatever the PX4 mode)."""
+    st = truth["scenario_t_s"]
+    rows = np.isfinite(st) & (st >= 0.0)
+    if not rows.any():
+        return math.nan, ()
+    t = st[rows]
+    sp = truth.stack((*_SETPOINT, "sp_yaw_rad"))[rows]
+    err = np.linalg.norm(truth.stack(_POSITION)[rows] - sp[:, :3], axis=1)
+    starts = [0, *np.flatnonzero(_changes(sp)).tolist()]
+    ends = [*starts[1:], len(t)]
+    events = []
+    for i0, i1 in zip(starts, ends, strict=True):
+        t_event = 0.0 if i0 == 0 else round(float(t[i0]), 6)  # rounding: float noise only
+        above = np.flatnonzero(err[i0:i1] >= REACH_THRESHOLD_M)
+        reach: float | None
+        if above.size == 0:
+            reach = 0.0
+        elif i0 + above[-1] == i1 - 1:
+            reach = None  # still (or again) outside at the next event or at the end
+        else:
+            reach = round(float(t[i0 + above[-1] + 1]) - t_event, 6)
+        x, y, z, yaw = (float(v) for v in sp[i0])
+        events.append(SetpointReach(t_event, (x, y, z), yaw, reach))
+    return float(err[-1]), tuple(events)
+
+
 # ------------------------------------------------------------------------------ tick side
 def flight_ticks(flight: FlightLog) -> npt.NDArray[np.bool_]:
     """Mask of the tick-log records that belong to the flown scenario (module docstring)."""
@@ -332,6 +403,9 @@ def summarize(flight: FlightLog, *, bounds: Bounds | None = None) -> Summary:
         _truth_figures(flight.truth, bounds, impulses, can=flight.output == "can")
         if flight.truth is not None
         else None
+    )
+    final_error, setpoints = (
+        _setpoint_figures(flight.truth) if flight.truth is not None else (math.nan, ())
     )
     ticks = missed = 0
     certified = math.nan
@@ -384,6 +458,8 @@ def summarize(flight: FlightLog, *, bounds: Bounds | None = None) -> Summary:
         statuses=statuses,
         clock=_clock(flight, lockstep),
         output=flight.output,
+        final_position_error_m=final_error,
+        setpoints=setpoints,
     )
 
 
@@ -436,6 +512,25 @@ def format_summary(s: Summary) -> str:
         ("latency ms p50/p99/max", pct(s.latency_ms)),
         ("jitter ms p50/p99/max", pct(s.jitter_ms)),
         ("statuses", ", ".join(f"{k} {v}" for k, v in s.statuses.items()) or "—"),
+        (
+            "final position error",
+            f"{f(s.final_position_error_m)} m"
+            + (f" to {_point(s.setpoints[-1].position_ned_m)} m" if s.setpoints else ""),
+        ),
     ]
+    for i, sp in enumerate(s.setpoints):
+        until = "the end" if i == len(s.setpoints) - 1 else "the next"
+        reached = (
+            f"reached in {sp.time_to_reach_s:.2f} s"
+            if sp.time_to_reach_s is not None
+            else f"not reached (< {REACH_THRESHOLD_M} m and staying there until {until})"
+        )
+        rows.append(
+            (f"set-point {i}", f"t = {sp.t_s:.2f} s {_point(sp.position_ned_m)} m: {reached}")
+        )
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def _point(p: tuple[float, float, float]) -> str:
+    return "(" + ", ".join(f"{v:.2f}" for v in p) + ")"

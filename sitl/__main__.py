@@ -30,7 +30,8 @@ from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 from sitl.clock import LockstepRunner, RealTimeRunner
 from sitl.config import DEFAULT_SITL_CONFIG, SitlConfig, SitlConfigError
 from sitl.link import LinkStats, PtyLink
-from sitl.scenarios import SCENARIOS, get_scenario
+from sitl.scenario_file import resolve_scenario
+from sitl.scenarios import SCENARIOS
 from sitl.sim import Simulation, StartCondition
 from sitl.truthlog import TruthLog
 
@@ -52,7 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sitl-config", type=Path, default=DEFAULT_SITL_CONFIG, help="SITL TOML")
     parser.add_argument("--baud", type=int, default=None, help="UART baud (default: sitl.toml)")
     parser.add_argument("--lockstep", action="store_true", help="lockstep clock (docs/sitl.md)")
-    parser.add_argument("--scenario", default="hover", choices=sorted(SCENARIOS))
+    parser.add_argument(
+        "--scenario",
+        default="hover",
+        metavar="NAME|FILE.toml",
+        help=f"one of {', '.join(SCENARIOS)}, or a scenario file (docs/flights.md)",
+    )
     parser.add_argument("--duration", type=float, default=None, help="s after OFFBOARD engages")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--log-dir", type=Path, default=None, help="truth.csv and events.csv")
@@ -97,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = _configure(args)
         model = FlyingPlatform(FlyingPlatformParams.from_toml(args.config))
-        scenario = get_scenario(args.scenario)
+        scenario = resolve_scenario(args.scenario)
         if args.duration is not None:
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
     except (OSError, ValueError, KeyError) as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,6 +87,37 @@ def write_truth(folder: Path, *, recovers: bool = True) -> None:
     log.event(0.0, math.nan, "setpoint", "(0.0; 0.0; -1.5) yaw 0.0")
     log.event(ENGAGE_SIM_S, 0.0, "offboard_engaged")
     log.event(ENGAGE_SIM_S + SHIFT_S, SHIFT_S, "setpoint", "(1.0; 0.0; -1.5) yaw 0.0")
+    log.close()
+
+
+def write_setpoint_track(
+    folder: Path,
+    setpoints: Sequence[tuple[float, tuple[float, float, float]]],
+    error_m: Callable[[float], float],
+    duration_s: float,
+) -> None:
+    """truth.csv only: 1 s of PX4 hold 3 m off, then ``duration_s`` of OFFBOARD.
+
+    ``setpoints`` are ``(scenario time s, NED m)``, sorted, the first at 0; the vehicle is
+    ``error_m(t)`` metres north of the set-point in force at scenario time ``t``.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    log = TruthLog(folder)
+    col = {name: i for i, name in enumerate(TRUTH_COLUMNS)}
+    n_pre = round(ENGAGE_SIM_S / PERIOD_S)
+    for k in range(n_pre + round(duration_s / PERIOD_S) + 1):
+        st = (k - n_pre) * PERIOD_S if k >= n_pre else math.nan
+        flown = k >= n_pre
+        active = [p for t, p in setpoints if t <= st + 1e-9][-1] if flown else setpoints[0][1]
+        err = error_m(st) if flown else 3.0
+        row: list[object] = [0.0] * len(TRUTH_COLUMNS)
+        row[col["t_s"]] = k * PERIOD_S
+        row[col["scenario_t_s"]] = st
+        row[col["mode"]] = "OFFBOARD" if k >= n_pre else "AUTO_LOITER"
+        for axis, value in zip("xyz", active, strict=True):
+            row[col[f"{axis}_ned_m"]] = value + (err if axis == "x" else 0.0)
+            row[col[f"sp_{axis}_ned_m"]] = value
+        log.row(row)
     log.close()
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ihmpc_synthetic import make_flight
+from ihmpc_synthetic import make_flight, write_setpoint_track
 
 from ihmpc.flightlog import load_flight, read_truth
 from ihmpc.metrics import Percentiles, Summary, format_summary, summarize
@@ -81,3 +81,58 @@ def test_truth_reader_keeps_modes(tmp_path: Path) -> None:
     truth = read_truth(tmp_path / "truth.csv")
     assert truth.mode[0] == "AUTO_LOITER" and truth.mode[-1] == "OFFBOARD"
     assert truth["armed"][0] == 1.0
+
+
+def test_final_error_and_time_to_reach_of_the_synthetic_shift(
+    synthetic: tuple[Summary, object],
+) -> None:
+    s, _ = synthetic
+    out = s.to_json()
+    # The last row (scenario 5.0 s) is 0.04 m off the shifted set-point (1, 0, -1.5).
+    assert out["final_position_error_m"] == pytest.approx(0.04)
+    assert out["setpoints"] == [
+        {"t_s": 0.0, "position_ned_m": [0.0, 0.0, -1.5], "yaw_rad": 0.0, "time_to_reach_s": 0.0},
+        {"t_s": 2.0, "position_ned_m": [1.0, 0.0, -1.5], "yaw_rad": 0.0, "time_to_reach_s": 1.0},
+    ]
+    text = " ".join(format_summary(s).split())
+    assert "final position error 0.0400 m to (1.00, 0.00, -1.50) m" in text
+    assert "set-point 1 t = 2.00 s (1.00, 0.00, -1.50) m: reached in 1.00 s" in text
+
+
+def test_time_to_reach_needs_staying_within_until_the_next_set_point(tmp_path: Path) -> None:
+    a, b, c = (0.0, 0.0, -1.5), (1.0, 0.0, -1.5), (1.0, 1.0, -2.0)
+
+    def error_m(t: float) -> float:
+        if t < 1.0 - 1e-9:
+            return 0.0  # on the start set-point from engagement on
+        if t < 1.5 - 1e-9:
+            return 1.0
+        if t < 1.8 - 1e-9:
+            return 0.049  # within 0.05 m from 1.5 s ...
+        if t < 2.2 - 1e-9:
+            return 0.1  # ... out again ...
+        if t < 3.0 - 1e-9:
+            return 0.01  # ... and within to the next set-point from 2.2 s: reached in 1.2 s
+        return 0.2  # never within 0.05 m of c
+
+    write_setpoint_track(tmp_path, [(0.0, a), (1.0, b), (3.0, c)], error_m, duration_s=5.0)
+    s = summarize(load_flight(tmp_path))
+    assert [(sp.t_s, sp.position_ned_m) for sp in s.setpoints] == [(0.0, a), (1.0, b), (3.0, c)]
+    assert [sp.time_to_reach_s for sp in s.setpoints] == [0.0, pytest.approx(1.2), None]
+    assert s.final_position_error_m == pytest.approx(0.2)
+    assert s.to_json()["setpoints"][2]["time_to_reach_s"] is None
+    text = " ".join(format_summary(s).split())
+    assert "set-point 2 t = 3.00 s (1.00, 1.00, -2.00) m: not reached" in text
+
+
+def test_reached_only_at_the_last_row_and_no_truth(tmp_path: Path) -> None:
+    write_setpoint_track(
+        tmp_path / "late", [(0.0, (0.0, 0.0, -1.5))], lambda t: 0.0 if t > 1.995 else 0.5, 2.0
+    )
+    s = summarize(load_flight(tmp_path / "late"))
+    assert [sp.time_to_reach_s for sp in s.setpoints] == [pytest.approx(2.0)]
+    assert s.final_position_error_m == 0.0
+    make_flight(tmp_path / "ticks")
+    (tmp_path / "ticks" / "truth.csv").unlink()
+    s = summarize(load_flight(tmp_path / "ticks"))
+    assert s.setpoints == () and s.to_json()["final_position_error_m"] is None

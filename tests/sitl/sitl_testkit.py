@@ -95,6 +95,8 @@ class FlightLog:
     heartbeat_modes: list[tuple[int, int]] = field(default_factory=list)  # (custom, base)
     counts: dict[str, int] = field(default_factory=dict)
     link_closed: bool = False
+    # SET_POSITION_TARGET_LOCAL_NED from the ground station: (time_boot_ms, (x, y, z, yaw)).
+    setpoints: list[tuple[int, tuple[float, float, float, float]]] = field(default_factory=list)
 
 
 class Companion:
@@ -149,6 +151,8 @@ class Companion:
             self.log.heartbeat_modes.append((msg.custom_mode, msg.base_mode))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self.reference_ned_m = np.array([msg.x, msg.y, msg.z])
+            if msg.get_srcSystem() == 255:
+                self.log.setpoints.append((msg.time_boot_ms, (msg.x, msg.y, msg.z, msg.yaw)))
 
     def fly(
         self,
