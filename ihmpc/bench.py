@@ -1,7 +1,9 @@
 """``ihmpc bench mpc``: the controller in a nominal linear simulation of the Flying Platform.
 
-Two scenarios, as the paper's Section V-C: ``hover`` (small noisy deviations about hover) and
-``setpoint_shift`` (a 1 m horizontal set-point shift held for 0.3 s, then back, as in Fig. 4).
+Three scenarios: as the paper's Section V-C, ``hover`` (small noisy deviations about hover) and
+``setpoint_shift`` (a 1 m horizontal set-point shift held for 0.3 s, then back, as in Fig. 4);
+and ``goto`` (issue 9): steps from hover to each corner of the daemon's accepted set-point box,
+then a quick succession of set-points, which only the reference governor makes feasible.
 The plant is the controller's own linear model discretised exactly with the input held over
 each tick (zero-order hold), so the figures measure the solver, not model mismatch.
 """
@@ -15,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
-from mpc import Controller, ControllerConfig
+from mpc import Controller, ControllerConfig, Status
 from mpc.models.flying_platform import FlyingPlatform
 
 FloatArray = NDArray[np.float64]
@@ -34,10 +36,19 @@ class ScenarioResult:
     statuses: dict[str, int]
     max_position_error_m: float
     max_bound_violation: float
+    planless: int = 0
+    """Ticks with neither a new certified plan nor a shifted certified one (status no_plan or
+    an uncertified plan applied)."""
+    cost_rises: int = 0
+    """Ticks whose certified cost exceeds the shifted previous plan's (same reference)."""
+    cost_comparisons: int = 0
+    """Ticks where that comparison applies: certified, effective reference unchanged."""
+    reach_s: tuple[float | None, ...] = ()
+    """Per set-point event: time to within 5 cm of it and staying, s (None: never)."""
 
     def summary(self) -> dict[str, object]:
         """The JSON form: ticks, solve_ms p50/p99/max, iterations mean/max, certified fraction."""
-        return {
+        out: dict[str, object] = {
             "ticks": int(self.solve_ms.size),
             "solve_ms": {
                 "p50": float(np.percentile(self.solve_ms, 50)),
@@ -50,6 +61,16 @@ class ScenarioResult:
             },
             "certified_fraction": float(self.certified.mean()),
         }
+        if self.name == "goto":
+            out.update(
+                planless_ticks=self.planless,
+                fallback_ticks=self.statuses.get("fallback", 0),
+                max_bound_violation=self.max_bound_violation,
+                cost_rises=self.cost_rises,
+                cost_comparisons=self.cost_comparisons,
+                reach_s=list(self.reach_s),
+            )
+        return out
 
 
 def _discretise(A: FloatArray, B: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
@@ -84,24 +105,60 @@ def _fly(
     statuses: dict[str, int] = {}
     worst_error = 0.0
     worst_violation = 0.0
+    planless = rises = comparisons = 0
+    events = sorted(changes)
+    reach: list[float | None] = [None] * len(events)
+    event = -1
+    previous_effective: FloatArray | None = None
     for k in range(ticks):
         if k in changes:
             reference = changes[k]
+            event = events.index(k)
         start = time.perf_counter_ns()
         u, solution = controller.step(x, reference)
         solve_ms[k] = (time.perf_counter_ns() - start) * 1e-6
         iterations[k] = solution.iterations
         certified[k] = solution.certified
         statuses[solution.status.value] = statuses.get(solution.status.value, 0) + 1
+        status = solution.status
+        if not solution.certified and status is not Status.FALLBACK:
+            planless += 1
+        effective = solution.effective_reference
+        if (
+            solution.certified
+            and previous_effective is not None
+            and effective is not None
+            and np.array_equal(effective, previous_effective)
+            and np.isfinite(solution.shifted_cost)
+        ):
+            comparisons += 1
+            rises += solution.cost > solution.shifted_cost * (1 + 1e-9) + 1e-12
+        previous_effective = effective
         u_dev = u - trim
         rows = C @ np.concatenate([x - reference, u_dev])
         worst_violation = max(
             worst_violation, float(np.max(rows - upper)), float(np.max(lower - rows))
         )
         x = Ad @ x + Bd @ u_dev + rng.normal(size=n) * noise_std
-        worst_error = max(worst_error, float(np.linalg.norm((x - reference)[:3])))
+        error = float(np.linalg.norm((x - reference)[:3]))
+        worst_error = max(worst_error, error)
+        if event >= 0:
+            if error >= 0.05:
+                reach[event] = None
+            elif reach[event] is None:
+                reach[event] = (k + 1 - events[event]) * controller.period_s
     return ScenarioResult(
-        name, solve_ms, iterations, certified, statuses, worst_error, max(0.0, worst_violation)
+        name,
+        solve_ms,
+        iterations,
+        certified,
+        statuses,
+        worst_error,
+        max(0.0, worst_violation),
+        planless,
+        rises,
+        comparisons,
+        tuple(reach),
     )
 
 
@@ -122,8 +179,9 @@ def run_mpc_bench(
     shift_ticks: int = 300,
     repeats: int = 5,
     seed: int = 1,
+    goto_hold_ticks: int = 1500,
 ) -> tuple[str, dict[str, ScenarioResult]]:
-    """Run both scenarios; returns the backend name and the results by scenario.
+    """Run the three scenarios; returns the backend name and the results by scenario.
 
     ``setpoint_shift`` is flown ``repeats`` times (a fresh controller each time) and the ticks
     pooled, so that its p99 rests on enough constrained ticks.
@@ -157,7 +215,43 @@ def run_mpc_bench(
         max(p.max_position_error_m for p in pooled),
         max(p.max_bound_violation for p in pooled),
     )
-    return cfg.backend, {"hover": hover, "setpoint_shift": shift}
+    goto = _goto(model, cfg, noise * 0.1, seed, goto_hold_ticks)
+    return cfg.backend, {"hover": hover, "setpoint_shift": shift, "goto": goto}
+
+
+#: The daemon's default set-point box (configs/flying_platform.toml [reference]) about the
+#: hover point (0, 0, −1.5) m NED: deviations the daemon accepts.
+BOX_MIN_M = np.array([-5.0, -5.0, -3.5])
+BOX_MAX_M = np.array([5.0, 5.0, 1.5])
+
+
+def goto_events(hold_ticks: int, seed: int) -> list[tuple[int, FloatArray]]:
+    """Set-point events of ``goto``: each of the box's 8 corners from hover (then back to
+    hover), each held ``hold_ticks``; then six random box points 0.5 s apart, held at the end."""
+    rng = np.random.default_rng(seed)
+    events: list[tuple[int, FloatArray]] = []
+    k = 0
+    for corner in range(8):
+        r = np.zeros(12)
+        r[:3] = np.where([(corner >> i) & 1 for i in range(3)], BOX_MAX_M, BOX_MIN_M)
+        events += [(k, r), (k + hold_ticks, np.zeros(12))]
+        k += 2 * hold_ticks
+    for _ in range(6):
+        r = np.zeros(12)
+        r[:3] = rng.uniform(BOX_MIN_M, BOX_MAX_M)
+        events.append((k, r))
+        k += 50
+    return events
+
+
+def _goto(
+    model: FlyingPlatform, cfg: ControllerConfig, noise: FloatArray, seed: int, hold_ticks: int
+) -> ScenarioResult:
+    events = goto_events(hold_ticks, seed)
+    ticks = events[-1][0] + hold_ticks
+    ctrl = Controller.for_model(model, cfg)
+    _warm_up(ctrl)
+    return _fly(ctrl, "goto", ticks, events, noise, seed)
 
 
 def qp_backend_times(repeats: int = 300) -> dict[str, dict[str, float]]:

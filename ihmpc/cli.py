@@ -47,7 +47,10 @@ def _bench(args: argparse.Namespace) -> int:
     }
     config = dataclasses.replace(config, **overrides)
     backend, results = run_mpc_bench(
-        config=config, hover_ticks=args.hover_ticks, repeats=args.repeats
+        config=config,
+        hover_ticks=args.hover_ticks,
+        repeats=args.repeats,
+        goto_hold_ticks=args.goto_hold_ticks,
     )
     if args.json:
         out = {"backend": backend, **{name: r.summary() for name, r in results.items()}}
@@ -73,6 +76,17 @@ def _bench(args: argparse.Namespace) -> int:
             f"{name}: statuses {r.statuses}, max |position error| "
             f"{r.max_position_error_m:.3f} m, max bound violation {r.max_bound_violation:.2e}"
         )
+    goto = results["goto"]
+    reached = [t for t in goto.reach_s if t is not None]
+    print(
+        f"goto: {goto.planless} ticks without a plan, {goto.statuses.get('fallback', 0)} on the "
+        f"shifted plan; cost above the shifted plan's on {goto.cost_rises} of "
+        f"{goto.cost_comparisons} ticks; {len(reached)} of {len(goto.reach_s)} set-points "
+        "reached (< 5 cm)"
+    )
+    print(
+        "goto: time to 5 cm, s: " + " ".join("-" if t is None else f"{t:.2f}" for t in goto.reach_s)
+    )
     qp = qp_backend_times()
     print("one condensed QP (9), 45 rows x 33 unknowns, median µs:")
     for backend_name, cases in qp.items():
@@ -219,16 +233,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     mpc_bench.add_argument("--max-iterations", type=int, default=None)
     mpc_bench.add_argument("--hover-ticks", type=int, default=2000)
     mpc_bench.add_argument("--repeats", type=int, default=5)
+    mpc_bench.add_argument(
+        "--goto-hold-ticks", type=int, default=1500, help="ticks each goto set-point is held"
+    )
     mpc_bench.set_defaults(func=_bench)
 
+    from sitl.scenario_file import ScenarioError, resolve_scenario
     from sitl.scenarios import SCENARIOS
+
+    def scenario_arg(spec: str) -> str:
+        """A scenario name or a valid scenario file (checked now, for a usage error)."""
+        try:
+            resolve_scenario(spec)
+        except ScenarioError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return spec
 
     fly = sub.add_parser(
         "fly",
         help="a loopback flight: ihmpc-sitl and ihmpcd on a pty",
         description="Start ihmpc-sitl and ihmpcd on a pty, fly a scenario, print a summary.",
     )
-    fly.add_argument("--scenario", default="hover", choices=sorted(SCENARIOS))
+    fly.add_argument(
+        "--scenario",
+        default="hover",
+        type=scenario_arg,
+        metavar="NAME|FILE.toml",
+        help=f"one of {', '.join(SCENARIOS)}, or a scenario file (docs/flights.md)",
+    )
     fly.add_argument("--lockstep", action="store_true", help="lockstep clock (else real time)")
     fly.add_argument("--duration", type=float, default=None, help="s after OFFBOARD engages")
     fly.add_argument(

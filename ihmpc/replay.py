@@ -82,6 +82,7 @@ FLAP_NAMES = tuple(f"flap {i}{ab}" for i in (1, 2, 3) for ab in "ab")
 INPUT_NAMES = tuple(f"T_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3))
 STEP, HOLD, SKIP = 0, 1, 2
 _HOLD_STATUS = 6
+_NO_PLAN_STATUS = 7
 _NO_OUTPUT = 255
 _FAILSAFE = 4  # daemon.supervisor.Mode.FAILSAFE
 _POSITION_IGNORE = 0b111  # SET_POSITION_TARGET_LOCAL_NED type_mask bits (as daemon.app)
@@ -113,6 +114,10 @@ class RecordedTicks:
         Deviation given to the controller (yaw-fixed frame).
     u : ndarray (n, 9)
         Recorded input, N (NaN without output).
+    state : ndarray (n, 12)
+        Absolute state of each tick (the tick log's ``state`` layout; NaN without one).
+    reference : ndarray (n, 12)
+        Requested reference of each tick (absolute, the daemon's unwrapped yaw).
     via_tlog : bool
         Reconstructed from a .tlog (inputs went through float32 controls).
     sent : ndarray (n,) of bool, optional
@@ -125,6 +130,8 @@ class RecordedTicks:
     reset: npt.NDArray[np.bool_]
     x: FloatArray
     u: FloatArray
+    state: FloatArray
+    reference: FloatArray
     via_tlog: bool = False
     sent: npt.NDArray[np.bool_] | None = None
 
@@ -141,7 +148,7 @@ def _from_tick_log(path: Path) -> RecordedTicks:
         logger.warning("%s: %d bytes after the last valid record ignored", path, log.ignored_bytes)
     status = r["status"].astype(np.int64)
     kind = np.full(len(r), SKIP, dtype=np.int8)
-    kind[status < _HOLD_STATUS] = STEP
+    kind[(status < _HOLD_STATUS) | (status == _NO_PLAN_STATUS)] = STEP
     kind[status == _HOLD_STATUS] = HOLD
     mode = r["mode"].astype(np.int64)
     reset = np.zeros(len(r), dtype=bool)
@@ -153,13 +160,15 @@ def _from_tick_log(path: Path) -> RecordedTicks:
         reset,
         r["x"].astype(np.float64),
         r["u"].astype(np.float64),
+        r["state"].astype(np.float64),
+        r["reference"].astype(np.float64),
         sent=r["sent"] == 1,
     )
 
 
 def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     from daemon.config import load_config
-    from daemon.state import StateEstimator, VehicleState, deviation_yaw_fixed
+    from daemon.state import StateEstimator, VehicleState, deviation_yaw_fixed, state_vector
     from mpc.models.actuator_controls import decode_controls
     from mpc.models.flying_platform import FlyingPlatform, FlyingPlatformParams
 
@@ -172,7 +181,8 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     ref_pos: tuple[float, float, float] = tuple(cfg.reference.position_ned_m)  # type: ignore[assignment]
     ref_yaw = float(cfg.reference.yaw_rad)
     lo, hi = cfg.reference.box_min_ned_m, cfg.reference.box_max_ned_m
-    raw: list[tuple[float, float, VehicleState | None, FloatArray, FloatArray]] = []
+    raw: list[tuple[float, float, VehicleState | None, FloatArray, FloatArray, FloatArray]] = []
+    ref_yaw_unwrapped = ref_yaw
     group0: tuple[float, float, FloatArray] | None = None
     for frame in iter_tlog(path):
         m = frame.msg
@@ -193,20 +203,24 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
                 and all(lo[i] <= pos[i] <= hi[i] for i in range(3))
             ):
                 ref_pos, ref_yaw = pos, math.remainder(yaw, 2 * math.pi)
+                # As the daemon: the governor's yaw is unwrapped across set-points.
+                ref_yaw_unwrapped += math.remainder(ref_yaw - ref_yaw_unwrapped, 2 * math.pi)
         elif mid == MSG_SET_ACTUATOR_CONTROL_TARGET and src == ours:
             controls = np.asarray(m.controls, dtype=np.float64)
             if m.group_mlx == 0:
                 group0 = (m.time_usec * 1e-6, frame.t_unix_s, controls)
                 state = estimator.latest
                 x = deviation_yaw_fixed(state, ref_pos, ref_yaw) if state else np.full(12, np.nan)
-                pending = (state, x)
+                ref = np.zeros(12)
+                ref[0:3], ref[8] = ref_pos, ref_yaw_unwrapped
+                pending = (state, x, ref)
             elif m.group_mlx == 1 and group0 is not None:
                 fan, flap = decode_controls(
                     group0[2], controls, max_thrust_n=p.max_fan_thrust_n,
                     max_flap_rad=p.flap_limit_rad,
                 )  # fmt: skip
                 u = model.actuators_to_thrust(fan, flap)
-                raw.append((group0[0], group0[1], pending[0], pending[1], u))
+                raw.append((group0[0], group0[1], pending[0], pending[1], u, pending[2]))
                 group0 = None
     if not raw:
         raise ReplayError(f"{path}: no SET_ACTUATOR_CONTROL_TARGET from the daemon")
@@ -216,7 +230,10 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     offset = float(np.min(np.array([r[1] for r in raw]) - t))
     kind = np.full(len(raw), STEP, dtype=np.int8)
     reset = np.zeros(len(raw), dtype=bool)
-    for k, (tk, _, state, _, _) in enumerate(raw):
+    states = np.full((len(raw), 12), np.nan)
+    for k, (tk, _, state, _, _, _) in enumerate(raw):
+        if state is not None:
+            state_vector(state, states[k])
         age = math.inf if state is None else tk + offset - state.t_rx_s
         if age > cfg.supervisor.state_stale_s:
             kind[k] = HOLD
@@ -229,6 +246,8 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
         reset,
         np.array([r[3] for r in raw]),
         np.array([r[4] for r in raw]),
+        states,
+        np.array([r[5] for r in raw]),
         via_tlog=True,
     )
 
@@ -539,19 +558,26 @@ def _replay_inputs(
     """
     out = np.full((len(ticks), 9), np.nan)
     out_controls = np.full((len(ticks), 16), np.nan)
+    from daemon.state import yaw_fixed_frame
+
     last_step_s = -math.inf
+    x_ref, frame = np.zeros(12), np.eye(12)
     for k in range(len(ticks)):
         if ticks.reset[k]:
             controller.reset()
             last_step_s = -math.inf
         kind = ticks.kind[k]
         if kind == STEP:
-            u, _ = controller.step(ticks.x[k])
+            # As the daemon: the state in the references' coordinates and the yaw-fixed frame.
+            yaw_fixed_frame(ticks.state[k], float(ticks.reference[k, 8]), x_ref, frame)
+            u, _ = controller.step(x_ref, ticks.reference[k], frame=frame)
             last_step_s = float(ticks.t_s[k])
         elif kind == HOLD and math.isfinite(last_step_s):
             u = controller.predicted_input(float(ticks.t_s[k]) - last_step_s)
         else:
             continue
+        if ticks.sent is not None and not ticks.sent[k]:
+            continue  # solved, as the daemon does outside ACTIVE/HOLD, but nothing was sent
         u_applied, controls = actuators.command(np.asarray(u, dtype=np.float64))
         out_controls[k] = controls
         if ticks.via_tlog:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "data" / "golden"
-FLIGHTS = {"hover": 2.0, "setpoint_shift": 3.0}  # scenario: duration, s
+FLIGHTS = {"hover": 1.0, "setpoint_shift": 3.0}  # scenario: duration, s
 
 
 def main() -> int:

@@ -12,7 +12,9 @@ from ihmpc.cli import main
 
 
 def test_bench_scenarios_fly_and_certify() -> None:
-    backend, results = run_mpc_bench(hover_ticks=200, shift_ticks=200, repeats=1)
+    backend, results = run_mpc_bench(
+        hover_ticks=200, shift_ticks=200, repeats=1, goto_hold_ticks=30
+    )
     assert backend == "daqp"
     hover, shift = results["hover"], results["setpoint_shift"]
     assert hover.solve_ms.size == 200 and shift.solve_ms.size == 200
@@ -31,9 +33,15 @@ def test_bench_scenarios_fly_and_certify() -> None:
 
 
 def test_bench_json_schema(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "mpc", "--json", "--hover-ticks", "60", "--repeats", "1"]) == 0
+    args = ["--hover-ticks", "60", "--repeats", "1", "--goto-hold-ticks", "40"]
+    assert main(["bench", "mpc", "--json", *args]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"backend", "hover", "setpoint_shift"}
+    assert set(out) == {"backend", "hover", "setpoint_shift", "goto"}
+    goto = out.pop("goto")
+    assert goto["ticks"] == 16 * 40 + 6 * 50 - 50 + 40
+    assert goto["planless_ticks"] == 0 and goto["max_bound_violation"] == 0.0
+    assert len(goto["reach_s"]) == 22
+    assert 0 <= goto["cost_rises"] <= goto["cost_comparisons"] <= goto["ticks"]
     for name in ("hover", "setpoint_shift"):
         r = out[name]
         assert set(r) == {"ticks", "solve_ms", "iterations", "certified_fraction"}
@@ -45,5 +53,5 @@ def test_bench_json_schema(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_bench_with_piqp(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "mpc", "--json", "--backend", "piqp", "--hover-ticks", "30",
-                 "--repeats", "1"]) == 0  # fmt: skip
+                 "--repeats", "1", "--goto-hold-ticks", "20"]) == 0  # fmt: skip
     assert json.loads(capsys.readouterr().out)["backend"] == "piqp"

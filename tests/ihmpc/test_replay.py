@@ -28,7 +28,8 @@ def test_golden_log_replays(scenario: str) -> None:
 
 
 def test_golden_logs_are_small() -> None:
-    assert sum(p.stat().st_size for p in GOLDEN.rglob("*") if p.is_file()) < 1_000_000
+    # ~1570 records of 636 bytes (96 of them the governor's effective reference, issue 9).
+    assert sum(p.stat().st_size for p in GOLDEN.rglob("*") if p.is_file()) < 1_200_000
 
 
 def _inject(src: Path, dst: Path, index: int, input_index: int, delta_n: float) -> None:
