@@ -43,6 +43,8 @@ class ScenarioResult:
     """Ticks whose certified cost exceeds the shifted previous plan's (same reference)."""
     cost_comparisons: int = 0
     """Ticks where that comparison applies: certified, effective reference unchanged."""
+    max_cost_rise: float = 0.0
+    """Largest relative rise ``J / J_shifted − 1`` over those ticks."""
     reach_s: tuple[float | None, ...] = ()
     """Per set-point event: time to within 5 cm of it and staying, s (None: never)."""
 
@@ -68,6 +70,7 @@ class ScenarioResult:
                 max_bound_violation=self.max_bound_violation,
                 cost_rises=self.cost_rises,
                 cost_comparisons=self.cost_comparisons,
+                max_cost_rise=self.max_cost_rise,
                 reach_s=list(self.reach_s),
             )
         return out
@@ -106,6 +109,7 @@ def _fly(
     worst_error = 0.0
     worst_violation = 0.0
     planless = rises = comparisons = 0
+    max_rise = 0.0
     events = sorted(changes)
     reach: list[float | None] = [None] * len(events)
     event = -1
@@ -133,6 +137,8 @@ def _fly(
         ):
             comparisons += 1
             rises += solution.cost > solution.shifted_cost * (1 + 1e-9) + 1e-12
+            if solution.shifted_cost > 1e-9:
+                max_rise = max(max_rise, solution.cost / solution.shifted_cost - 1.0)
         previous_effective = effective
         u_dev = u - trim
         rows = C @ np.concatenate([x - reference, u_dev])
@@ -155,10 +161,11 @@ def _fly(
         statuses,
         worst_error,
         max(0.0, worst_violation),
-        planless,
-        rises,
-        comparisons,
-        tuple(reach),
+        planless=planless,
+        cost_rises=rises,
+        cost_comparisons=comparisons,
+        max_cost_rise=max_rise,
+        reach_s=tuple(reach),
     )
 
 
@@ -179,7 +186,7 @@ def run_mpc_bench(
     shift_ticks: int = 300,
     repeats: int = 5,
     seed: int = 1,
-    goto_hold_ticks: int = 1500,
+    goto_hold_ticks: int = 2000,
 ) -> tuple[str, dict[str, ScenarioResult]]:
     """Run the three scenarios; returns the backend name and the results by scenario.
 
@@ -215,7 +222,9 @@ def run_mpc_bench(
         max(p.max_position_error_m for p in pooled),
         max(p.max_bound_violation for p in pooled),
     )
-    goto = _goto(model, cfg, noise * 0.1, seed, goto_hold_ticks)
+    # goto without process noise: its cost comparison is then the nominal Lyapunov test (the
+    # plant holds u(0) over the tick where the plan has ũ(t): the only mismatch left).
+    goto = _goto(model, cfg, noise * 0.0, seed, goto_hold_ticks)
     return cfg.backend, {"hover": hover, "setpoint_shift": shift, "goto": goto}
 
 

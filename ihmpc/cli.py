@@ -81,8 +81,8 @@ def _bench(args: argparse.Namespace) -> int:
     print(
         f"goto: {goto.planless} ticks without a plan, {goto.statuses.get('fallback', 0)} on the "
         f"shifted plan; cost above the shifted plan's on {goto.cost_rises} of "
-        f"{goto.cost_comparisons} ticks; {len(reached)} of {len(goto.reach_s)} set-points "
-        "reached (< 5 cm)"
+        f"{goto.cost_comparisons} ticks (at most {goto.max_cost_rise:.2%}); {len(reached)} of "
+        f"{len(goto.reach_s)} set-points reached (< 5 cm)"
     )
     print(
         "goto: time to 5 cm, s: " + " ".join("-" if t is None else f"{t:.2f}" for t in goto.reach_s)
@@ -234,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     mpc_bench.add_argument("--hover-ticks", type=int, default=2000)
     mpc_bench.add_argument("--repeats", type=int, default=5)
     mpc_bench.add_argument(
-        "--goto-hold-ticks", type=int, default=1500, help="ticks each goto set-point is held"
+        "--goto-hold-ticks", type=int, default=2000, help="ticks each goto set-point is held"
     )
     mpc_bench.set_defaults(func=_bench)
 

@@ -1,0 +1,53 @@
+"""End to end (issue 9): a lockstep flight from a scenario file to a corner of the accepted box —
+(5, 2, -1) m, 5.4 m from hover, then the corner (5, 5, -5) m, 5 m away with a 4 m climb. Before
+the reference governor the daemon accepted such set-points and the vehicle flipped."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.recorder import read_tick_log
+from daemon.supervisor import Mode
+from ihmpc.cli import main
+
+pytestmark = pytest.mark.slow
+
+CORNER = Path(__file__).parents[2] / "configs" / "scenarios" / "corner.toml"
+
+
+def test_corner_flight_is_flown_on_certified_plans(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    logs, summary = tmp_path / "logs", tmp_path / "s.json"
+    rc = main(
+        ["fly", "--scenario", str(CORNER), "--lockstep", "--log-dir", str(logs),
+         "--json", str(summary)]
+    )  # fmt: skip
+    out = capsys.readouterr()
+    assert rc == 0, out.err[-3000:]
+    s = json.loads(summary.read_text())
+    assert s["final_position_error_m"] < 0.05
+    assert [e["time_to_reach_s"] is not None for e in s["setpoints"]] == [True, True, True]
+    assert s["input_bound_violation"] == 0.0
+    # Every flown tick a new certified plan: no shifted plan, no tick without one.
+    statuses = s["statuses"]
+    assert statuses.get("certified", 0) >= 1990
+    assert not {"fallback", "no_plan", "uncertified", "infeasible"} & set(statuses)
+    # The supervisor never escalated for the controller or the state, and never reached
+    # FAILSAFE. (A lockstep SITL judged on the wall clock can make a state look stale on a busy
+    # machine: such a HOLD is not the controller's, docs/daemon.md.)
+    log_text = (logs / "ihmpcd.log").read_text()
+    assert "no certified plan" not in log_text and "implausible" not in log_text
+    records = read_tick_log(next(logs.glob("*.ihtl"))).records
+    assert not np.any(records["mode"] == Mode.FAILSAFE)
+    # The effective reference moved monotonically toward each requested one.
+    active = records[np.isfinite(records["effective_reference"][:, 0])]
+    for target in np.unique(active["reference"][:, :3], axis=0):
+        leg = active[np.all(active["reference"][:, :3] == target, axis=1)]
+        gap = np.linalg.norm(leg["effective_reference"][:, :3] - target, axis=1)
+        assert np.all(np.diff(gap) <= 1e-9)
+        assert gap[-1] == 0.0
