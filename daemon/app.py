@@ -206,7 +206,7 @@ class Daemon:
         self.estimator = StateEstimator(mc.state_source)
         self.supervisor = Supervisor.from_config(cfg.supervisor)
         self.plausibility = Plausibility.from_config(cfg.supervisor)
-        self._events = EventLimiter(min_interval_s=1.0)
+        self._events = EventLimiter(min_interval_s=1.0, burst=5)
         self._plan_certified = False
         self.lockstep = cfg.loop.lockstep
         self.ticker: DeadlineScheduler | LockstepTicker = (

@@ -199,8 +199,11 @@ class Plausibility:
 
 
 class EventLimiter:
-    """At most one event per ``min_interval_s``; the others are counted, not shown.
+    """A token bucket for events: ``burst`` at once, then one per ``min_interval_s``; the
+    others are counted, not shown.
 
+    A normal sequence of transitions (WAIT_STATE, ACTIVE, HOLD, FAILSAFE, ACTIVE within a
+    second) fits in the burst and is shown whole; a flood is cut to one event per interval.
     The caller asks :meth:`allow` for each event (a transition's STATUSTEXT and log line) and
     appends :meth:`suffix` to the message it then sends, so the number of events it did not
     see is reported. When a flood stops, the last events may all have been suppressed: on
@@ -211,7 +214,9 @@ class EventLimiter:
     Parameters
     ----------
     min_interval_s : float
-        Shortest time between two allowed events, s (0 lets everything through).
+        Time to earn one event back, s (0 lets everything through).
+    burst : int
+        Events allowed at once (the bucket's size, ≥ 1).
 
     Attributes
     ----------
@@ -224,21 +229,42 @@ class EventLimiter:
         Events refused since construction.
     """
 
-    __slots__ = ("_last_s", "min_interval_s", "pending", "suppressed", "total_suppressed")
+    __slots__ = (
+        "_last_s",
+        "_tokens",
+        "burst",
+        "min_interval_s",
+        "pending",
+        "suppressed",
+        "total_suppressed",
+    )
 
-    def __init__(self, min_interval_s: float = 1.0) -> None:
+    def __init__(self, min_interval_s: float = 1.0, *, burst: int = 1) -> None:
         if not (math.isfinite(min_interval_s) and min_interval_s >= 0):
             raise ValueError(f"min_interval_s must be finite and >= 0, got {min_interval_s!r}")
+        if isinstance(burst, bool) or not isinstance(burst, int) or burst < 1:
+            raise ValueError(f"burst must be an integer >= 1, got {burst!r}")
         self.min_interval_s = float(min_interval_s)
+        self.burst = burst
+        self._tokens = float(burst)
         self._last_s = -math.inf
         self.suppressed = 0
         self.pending = 0
         self.total_suppressed = 0
 
+    def _refill(self, now_s: float) -> None:
+        if self.min_interval_s == 0 or self._last_s == -math.inf:
+            self._tokens = float(self.burst)
+        elif now_s > self._last_s:
+            earned = (now_s - self._last_s) / self.min_interval_s
+            self._tokens = min(float(self.burst), self._tokens + earned)
+        self._last_s = max(self._last_s, now_s)
+
     def allow(self, now_s: float) -> bool:
         """Whether an event at ``now_s`` (monotonic, s) may be shown; counts it if not."""
-        if now_s - self._last_s >= self.min_interval_s:
-            self._last_s = now_s
+        self._refill(now_s)
+        if self._tokens >= 1.0 - 1e-9:
+            self._tokens = max(0.0, self._tokens - 1.0)
             self.suppressed = self.pending
             self.pending = 0
             return True
@@ -248,7 +274,10 @@ class EventLimiter:
 
     def due(self, now_s: float) -> bool:
         """Whether refused events wait and the next event at ``now_s`` would be allowed."""
-        return self.pending > 0 and now_s - self._last_s >= self.min_interval_s
+        if not self.pending:
+            return False
+        self._refill(now_s)
+        return self._tokens >= 1.0 - 1e-9
 
     def suffix(self) -> str:
         """``" (+N suppressed)"`` for the event just allowed, or ``""`` if none was refused."""

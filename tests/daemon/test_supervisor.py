@@ -372,6 +372,21 @@ def test_limiter_with_the_supervisor_flood() -> None:
     assert "suppressed)" in shown[1]
 
 
+def test_limiter_burst_shows_a_normal_sequence_whole_and_cuts_a_flood() -> None:
+    # As the daemon uses it: the start-up and a HOLD → FAILSAFE → ACTIVE escalation within one
+    # second are all shown (the burst); a 100 Hz flood then gets one event per second.
+    lim = EventLimiter(min_interval_s=1.0, burst=5)
+    quick = [lim.allow(k * PERIOD_S) for k in range(7)]  # seven transitions in 70 ms
+    assert quick == [True] * 5 + [False] * 2 and lim.pending == 2
+    # A 100 Hz flood for 3 s from t = 2 s: the bucket has earned two events back (one per
+    # second), then earns one a second: events at 2.0, 2.01, 3.0 and 4.0 s; the rest counted.
+    flood = [k for k in range(300) if lim.allow(2.0 + k * PERIOD_S)]
+    assert flood == [0, 1, 100, 200]
+    assert lim.total_suppressed == 2 + 300 - len(flood)
+    with pytest.raises(ValueError, match="burst"):
+        EventLimiter(burst=0)
+
+
 @pytest.mark.parametrize("bad", [-1.0, math.inf, math.nan])
 def test_limiter_interval_validated(bad: float) -> None:
     with pytest.raises(ValueError, match="min_interval_s"):
