@@ -567,10 +567,11 @@ class Problem:
                 coeffs = base + (self._KN @ xi).reshape(n_c, s)
                 x_now = x_eff
                 if gov is not None:
-                    step = float(result.x[self.n_free])
                     box_sign = result.signs[times.size * n_c :]
-                    kappa = min(1.0, max(0.0, gov.star + step / gov.root))
-                    coeffs = coeffs + step * gov.per_unit
+                    # κ within [0, 1] exactly (the QP holds the box to its tolerance), and the
+                    # rows certified below are those of the plan returned.
+                    kappa = min(1.0, max(0.0, gov.star + float(result.x[self.n_free]) / gov.root))
+                    coeffs = coeffs + (kappa - gov.star) * gov.root * gov.per_unit
                     x_now = x - kappa * gov.direction
             history.append(self.unconstrained_cost(x_now) + 0.5 * float(xi @ xi))
             certificate, new = self._check(coeffs, governed=gov is not None)

@@ -135,6 +135,21 @@ def test_governed_solution_satisfies_the_dynamics_for_the_moved_reference() -> N
     assert sol.cost == pytest.approx(0.5 * eta @ p.H @ eta, rel=1e-9)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_a_certified_governed_plan_holds_its_bounds_on_a_dense_grid(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    p = Controller.for_model(FlyingPlatform()).problem
+    x0 = np.zeros(12)
+    x0[3:6] = rng.normal(size=3) * 0.5
+    d = np.zeros(12)
+    d[:3] = rng.uniform(BOX_MIN_M, BOX_MAX_M)
+    sol = p.solve(x0, direction=d, max_iterations=3)
+    assert sol.certified and 0.0 <= sol.fraction <= 1.0
+    t = np.linspace(0.0, 6.0, 6001)
+    rows = p.C @ np.vstack([sol.state(t), sol.input(t)])
+    assert np.all(rows <= p.upper[:, None] + 1e-9) and np.all(rows >= p.lower[:, None] - 1e-9)
+
+
 def test_the_frame_maps_deviations_and_the_governor_survives_it() -> None:
     """step(x, r, frame=T) equals step(T x, T r) for a fixed rotation T."""
     yaw = 0.7
