@@ -31,6 +31,7 @@ SCHED_FIFO daemon's file I/O never competes with the tick.
 from __future__ import annotations
 
 import contextlib
+import enum
 import json
 import logging
 import os
@@ -51,13 +52,49 @@ logger = logging.getLogger(__name__)
 MAGIC = b"IHMPCTL1"
 FORMAT_VERSION = 1
 
+
 #: One tick. Times are monotonic seconds; NaN where a value does not exist that tick.
+class TickStatus(enum.IntEnum):
+    """The tick log's ``status`` code: the controller's solution status, or what the tick did
+    without one. One definition for the daemon, the readers and replay."""
+
+    CERTIFIED = 0
+    UNCERTIFIED = 1
+    TIME_BUDGET = 2
+    INFEASIBLE = 3
+    SOLVER_ERROR = 4
+    FALLBACK = 5
+    HOLD = 6
+    """The supervisor applied the last plan's predicted input (no solve this tick)."""
+    NO_PLAN = 7
+    UNKNOWN = 254
+    """A solution status this table does not know."""
+    NONE = 255
+    """No solve and no output."""
+
+    @classmethod
+    def of(cls, status: object) -> TickStatus:
+        """The code of an ``mpc.Status`` (by its value, e.g. ``"fallback"``); 254 unknown."""
+        return _BY_VALUE.get(str(getattr(status, "value", status)), cls.UNKNOWN)
+
+    @property
+    def solved(self) -> bool:
+        """The controller ran this tick (a solution status, not HOLD or none)."""
+        return self.value < 6 or self is TickStatus.NO_PLAN
+
+
+_BY_VALUE = {s.name.lower(): s for s in TickStatus if s.value < 254}
+
+#: Status name → code, as in the tick log's header ``status_names`` (255: no solve).
+STATUS_CODES = {s.name.lower(): int(s) for s in TickStatus if s.value < 254}
+
+
 TICK_DTYPE = np.dtype(
     [
         ("t_s", "<f8"),  # tick start, monotonic, s
         ("tick", "<u4"),  # tick index (missed ticks included)
         ("mode", "u1"),  # supervisor Mode code
-        ("status", "u1"),  # solution status code (header "status_names"), 255 = no solve
+        ("status", "u1"),  # TickStatus code (header "status_names"), 255 = no solve
         ("certified", "u1"),  # 1 when the solution's constraint certificate holds
         ("sent", "u1"),  # 1 when a setpoint was written this tick
         ("iterations", "<u2"),  # Algorithm 1 iterations

@@ -4,20 +4,25 @@ The controller is deterministic given its inputs and its warm start, so a log re
 version of ``mpc`` and replayed by another shows, tick by tick, where the two differ. Replay
 runs offline and as fast as it goes (no clock, no link).
 
+Every log kind drives the daemon's own :class:`daemon.core.ControlCore` — the same supervisor,
+plausibility check, reference governor input, controller and final clamp — with a fresh
+controller, so a replay cannot disagree with the daemon's policy; only the inputs differ.
+
 From a tick log (``.ihtl``, the reference source)
-    Each record that called ``Controller.step`` (statuses certified … fallback) is replayed
-    with the recorded deviation ``x`` — exactly what the daemon gave the controller; a HOLD
-    record (status ``hold``) replays ``predicted_input(t − t_last_step)``; records without
-    output are skipped; entering FAILSAFE resets the controller, as the daemon does. The
-    replayed input is compared with the record's ``u`` (thrust vectors after the NaN guard).
+    Each record gives the core its tick time, the recorded absolute state and its age, the
+    requested reference (a change is applied as the daemon had accepted it) and whether the
+    link was up (every mode but WAIT_LINK). The core's input on a tick that carries one is
+    compared with the record's ``u`` (thrust vectors after the final clamp); a tick on which
+    one side has an input and the other none counts as an infinite deviation.
 From a ``.tlog`` (a reconstruction)
-    The daemon's tick is rebuilt from the raw traffic: every SET_ACTUATOR_CONTROL_TARGET
-    pair the daemon sent is one tick; its state is the last ODOMETRY (through the daemon's own
-    ``StateEstimator``) and its set-point the last accepted SET_POSITION_TARGET_LOCAL_NED, the
-    deviation is the daemon's ``deviation_yaw_fixed``. A state older than ``state_stale_s``
-    (the clocks joined through the setpoints' ``time_usec``) makes a HOLD tick; a silence
-    longer than ``hold_max_s`` a FAILSAFE (controller reset). Both sides go through the
-    actuator map, the float32 of MAVLink and back, so they are compared in N like the tick log.
+    Every SET_ACTUATOR_CONTROL_TARGET pair the daemon sent is one tick; its state is the last
+    ODOMETRY (through the daemon's own ``StateEstimator``; its age by the clocks joined
+    through the setpoints' ``time_usec``), the set-points are the SET_POSITION_TARGET_LOCAL_NED
+    received since the previous tick (validated by the core as the daemon did), the link is up
+    while the autopilot's HEARTBEAT is recent. Silent ticks are added on the tick grid where the
+    state had gone stale, so that the supervisor sees the silences (HOLD, FAILSAFE); they are
+    not compared. Both sides go through the float32 of MAVLink and back, so they are compared
+    in N like the tick log.
 With ``--against LOG2``
     The replayed inputs are compared with LOG2's recorded ones instead, output tick by output
     tick from the first of each (LOG2's own states are not used).
@@ -80,14 +85,6 @@ fan, one float16 step at the flap limit for a flap (:func:`flap_quantum_rad`).""
 
 FLAP_NAMES = tuple(f"flap {i}{ab}" for i in (1, 2, 3) for ab in "ab")
 INPUT_NAMES = tuple(f"T_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3))
-STEP, HOLD, SKIP = 0, 1, 2
-_HOLD_STATUS = 6
-_NO_PLAN_STATUS = 7
-_NO_OUTPUT = 255
-_FAILSAFE = 4  # daemon.supervisor.Mode.FAILSAFE
-_POSITION_IGNORE = 0b111  # SET_POSITION_TARGET_LOCAL_NED type_mask bits (as daemon.app)
-_YAW_IGNORE = 1 << 10
-_MAV_FRAME_LOCAL_NED = 1
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 MSG_SET_ACTUATOR_CONTROL_TARGET = 139
 
@@ -98,7 +95,7 @@ class ReplayError(ValueError):
 
 @dataclass(frozen=True)
 class RecordedTicks:
-    """The ticks of a log, ready to replay.
+    """The ticks of a log, ready to replay through :class:`daemon.core.ControlCore`.
 
     Attributes
     ----------
@@ -106,69 +103,77 @@ class RecordedTicks:
         The file they come from.
     t_s : ndarray (n,)
         Tick start, the daemon's monotonic clock, s.
-    kind : ndarray (n,) of int
-        ``STEP`` (0), ``HOLD`` (1) or ``SKIP`` (2, no output).
-    reset : ndarray (n,) of bool
-        The controller is reset before this tick (FAILSAFE entered).
-    x : ndarray (n, 12)
-        Deviation given to the controller (yaw-fixed frame).
+    state : ndarray (n, 12)
+        The freshest absolute state at each tick (``daemon.state.state_vector`` layout; NaN
+        rows: none yet).
+    state_age_s : ndarray (n,)
+        Its age, s (NaN: none).
+    link_up : ndarray (n,) of bool
+        The autopilot link was up.
+    requests : dict
+        Tick index → set-points to apply before that tick: a ``daemon.core.Setpoint`` the
+        daemon had accepted (tick log), or the fields of a SET_POSITION_TARGET_LOCAL_NED that
+        the core validates as the daemon did (.tlog).
     u : ndarray (n, 9)
         Recorded input, N (NaN without output).
-    state : ndarray (n, 12)
-        Absolute state of each tick (the tick log's ``state`` layout; NaN without one).
-    reference : ndarray (n, 12)
-        Requested reference of each tick (absolute, the daemon's unwrapped yaw).
+    sent : ndarray (n,) of bool
+        A command was sent this tick (FAILSAFE sequences included).
+    synthetic : ndarray (n,) of bool
+        A tick the .tlog does not show, put on the tick grid in a silence (not compared).
     via_tlog : bool
         Reconstructed from a .tlog (inputs went through float32 controls).
-    sent : ndarray (n,) of bool, optional
-        The record says a command was sent (tick log only; None for a .tlog).
     """
 
     source: str
     t_s: FloatArray
-    kind: npt.NDArray[np.int8]
-    reset: npt.NDArray[np.bool_]
-    x: FloatArray
-    u: FloatArray
     state: FloatArray
-    reference: FloatArray
+    state_age_s: FloatArray
+    link_up: npt.NDArray[np.bool_]
+    requests: dict[int, list[Any]]
+    u: FloatArray
+    sent: npt.NDArray[np.bool_]
+    synthetic: npt.NDArray[np.bool_]
     via_tlog: bool = False
-    sent: npt.NDArray[np.bool_] | None = None
 
     def __len__(self) -> int:
         return len(self.t_s)
 
 
 def _from_tick_log(path: Path) -> RecordedTicks:
+    from daemon.core import Setpoint
     from daemon.recorder import read_tick_log
+    from daemon.supervisor import Mode
 
     log = read_tick_log(path)
     r = log.records
     if log.ignored_bytes:
         logger.warning("%s: %d bytes after the last valid record ignored", path, log.ignored_bytes)
-    status = r["status"].astype(np.int64)
-    kind = np.full(len(r), SKIP, dtype=np.int8)
-    kind[(status < _HOLD_STATUS) | (status == _NO_PLAN_STATUS)] = STEP
-    kind[status == _HOLD_STATUS] = HOLD
-    mode = r["mode"].astype(np.int64)
-    reset = np.zeros(len(r), dtype=bool)
-    reset[1:] = (mode[1:] == _FAILSAFE) & (mode[:-1] != _FAILSAFE)
+    reference = r["reference"].astype(np.float64)
+    requests: dict[int, list[Any]] = {}
+    previous = None
+    for k in range(len(r)):
+        key = (*reference[k, :3], reference[k, 8])
+        if key != previous:
+            pos = (float(key[0]), float(key[1]), float(key[2]))
+            requests[k] = [Setpoint(pos, math.remainder(float(key[3]), 2 * math.pi))]
+            previous = key
     return RecordedTicks(
         str(path),
         r["t_s"].astype(np.float64),
-        kind,
-        reset,
-        r["x"].astype(np.float64),
-        r["u"].astype(np.float64),
         r["state"].astype(np.float64),
-        r["reference"].astype(np.float64),
-        sent=r["sent"] == 1,
+        r["state_age_s"].astype(np.float64),
+        # Only WAIT_LINK follows from a link down (ACTIVE and HOLD do not look at it).
+        r["mode"] != Mode.WAIT_LINK,
+        requests,
+        r["u"].astype(np.float64),
+        r["sent"] == 1,
+        np.zeros(len(r), dtype=bool),
     )
 
 
 def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     from daemon.config import load_config
-    from daemon.state import StateEstimator, VehicleState, deviation_yaw_fixed, state_vector
+    from daemon.state import StateEstimator, state_vector
     from mpc.models.actuator_controls import decode_controls
     from mpc.models.flying_platform import FlyingPlatform, FlyingPlatformParams
 
@@ -178,78 +183,95 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     autopilot = (cfg.mavlink.autopilot_system_id, cfg.mavlink.autopilot_component_id)
     ours = (cfg.mavlink.autopilot_system_id, cfg.mavlink.component_id)
     estimator = StateEstimator(cfg.mavlink.state_source)
-    ref_pos: tuple[float, float, float] = tuple(cfg.reference.position_ned_m)  # type: ignore[assignment]
-    ref_yaw = float(cfg.reference.yaw_rad)
-    lo, hi = cfg.reference.box_min_ned_m, cfg.reference.box_max_ned_m
-    raw: list[tuple[float, float, VehicleState | None, FloatArray, FloatArray, FloatArray]] = []
-    ref_yaw_unwrapped = ref_yaw
-    group0: tuple[float, float, FloatArray] | None = None
+    # Per output tick: (time_usec s, unix s, state or None, pending requests, last heartbeat
+    # unix s, u).
+    raw: list[tuple[float, float, Any, list[Any], float, FloatArray]] = []
+    pending: list[Any] = []
+    heartbeat_unix_s = -math.inf
+    group0: tuple[float, float, FloatArray, Any, float] | None = None
     for frame in iter_tlog(path):
         m = frame.msg
         src = (m.get_srcSystem(), m.get_srcComponent())
         mid = m.get_msgId()
         if src == autopilot:
             estimator.update(m, frame.t_unix_s)
+            if mid == 0 and m.type != 18:  # HEARTBEAT, not a companion's
+                heartbeat_unix_s = frame.t_unix_s
         elif mid == MSG_SET_POSITION_TARGET_LOCAL_NED and (
             (m.target_system, m.target_component) == ours
         ):
-            pos = (float(m.x), float(m.y), float(m.z))
-            yaw = ref_yaw if m.type_mask & _YAW_IGNORE else float(m.yaw)
-            if (
-                cfg.reference.accept_setpoints
-                and m.coordinate_frame == _MAV_FRAME_LOCAL_NED
-                and not m.type_mask & _POSITION_IGNORE
-                and all(math.isfinite(v) for v in (*pos, yaw))
-                and all(lo[i] <= pos[i] <= hi[i] for i in range(3))
-            ):
-                ref_pos, ref_yaw = pos, math.remainder(yaw, 2 * math.pi)
-                # As the daemon: the governor's yaw is unwrapped across set-points.
-                ref_yaw_unwrapped += math.remainder(ref_yaw - ref_yaw_unwrapped, 2 * math.pi)
+            pending.append(
+                ((float(m.x), float(m.y), float(m.z)), float(m.yaw), int(m.coordinate_frame),
+                 int(m.type_mask))
+            )  # fmt: skip
         elif mid == MSG_SET_ACTUATOR_CONTROL_TARGET and src == ours:
             controls = np.asarray(m.controls, dtype=np.float64)
             if m.group_mlx == 0:
-                group0 = (m.time_usec * 1e-6, frame.t_unix_s, controls)
-                state = estimator.latest
-                x = deviation_yaw_fixed(state, ref_pos, ref_yaw) if state else np.full(12, np.nan)
-                ref = np.zeros(12)
-                ref[0:3], ref[8] = ref_pos, ref_yaw_unwrapped
-                pending = (state, x, ref)
+                group0 = (
+                    m.time_usec * 1e-6, frame.t_unix_s, controls, estimator.latest,
+                    heartbeat_unix_s,
+                )  # fmt: skip
             elif m.group_mlx == 1 and group0 is not None:
                 fan, flap = decode_controls(
                     group0[2], controls, max_thrust_n=p.max_fan_thrust_n,
                     max_flap_rad=p.flap_limit_rad,
                 )  # fmt: skip
                 u = model.actuators_to_thrust(fan, flap)
-                raw.append((group0[0], group0[1], pending[0], pending[1], u, pending[2]))
+                raw.append((group0[0], group0[1], group0[3], pending, group0[4], u))
+                pending = []
                 group0 = None
     if not raw:
         raise ReplayError(f"{path}: no SET_ACTUATOR_CONTROL_TARGET from the daemon")
-    t = np.array([r[0] for r in raw])
     # Unix time − monotonic time: the setpoint frames are stamped when written, just after
     # their tick started, so the smallest difference is the closest to the true offset.
-    offset = float(np.min(np.array([r[1] for r in raw]) - t))
-    kind = np.full(len(raw), STEP, dtype=np.int8)
-    reset = np.zeros(len(raw), dtype=bool)
-    states = np.full((len(raw), 12), np.nan)
-    for k, (tk, _, state, _, _, _) in enumerate(raw):
-        if state is not None:
-            state_vector(state, states[k])
-        age = math.inf if state is None else tk + offset - state.t_rx_s
-        if age > cfg.supervisor.state_stale_s:
-            kind[k] = HOLD
-        if k and tk - t[k - 1] > cfg.supervisor.hold_max_s:
-            reset[k] = True  # a silence that long went through FAILSAFE
+    offset = float(np.min(np.array([r[1] for r in raw]) - np.array([r[0] for r in raw])))
+    # The ticks the daemon sent, one silent tick before the first (the supervisor needs one
+    # step to WAIT_STATE before the one to ACTIVE), and silent ones on the tick grid wherever
+    # the last state had gone stale (FAILSAFE, a dropout), so that the supervisor sees the
+    # silences it saw. With a fresh state the daemon sends (a tick the .tlog would show), so no
+    # silent tick is put where the state is fresh; the controller's solves in FAILSAFE are not
+    # reconstructed (a tick log has them).
+    period = cfg.loop.period_s or 0.01
+    stale = cfg.supervisor.state_stale_s
+    times: list[float] = [raw[0][0] - period]
+    rows: list[int] = [-1]
+    for k, r in enumerate(raw):
+        if k:
+            before = raw[k - 1]
+            for j in range(1, round((r[0] - before[0]) / period)):
+                t = before[0] + j * period
+                st = before[2]
+                if st is None or t + offset - st.t_rx_s > stale:
+                    times.append(t)
+                    rows.append(-1 - (k - 1))  # silent: the state known after output k − 1
+        times.append(r[0])
+        rows.append(k)
+    n = len(times)
+    state = np.full((n, 12), np.nan)
+    age = np.full(n, np.nan)
+    link = np.zeros(n, dtype=bool)
+    u_rec = np.full((n, 9), np.nan)
+    sent = np.zeros(n, dtype=bool)
+    requests: dict[int, list[Any]] = {}
+    for i, (t, row) in enumerate(zip(times, rows, strict=True)):
+        src_row = raw[row if row >= 0 else -1 - row]
+        st, hb = src_row[2], src_row[4]
+        if i == 0:
+            st = None  # before the first output: link up, no state yet
+        if st is not None:
+            state_vector(st, state[i])
+            age[i] = t + offset - st.t_rx_s
+        link[i] = t + offset - hb <= cfg.supervisor.link_timeout_s
+        if row >= 0:
+            u_rec[i] = src_row[5]
+            sent[i] = True
+            if src_row[3]:
+                requests[i] = list(src_row[3])
+    synthetic = np.array(rows) < 0
     return RecordedTicks(
-        str(path),
-        t,
-        kind,
-        reset,
-        np.array([r[3] for r in raw]),
-        np.array([r[4] for r in raw]),
-        states,
-        np.array([r[5] for r in raw]),
+        str(path), np.array(times), state, age, link, requests, u_rec, sent, synthetic,
         via_tlog=True,
-    )
+    )  # fmt: skip
 
 
 def _resolve(log: Path) -> tuple[Path, str]:
@@ -542,49 +564,51 @@ def _compare_can(
 
 
 def _output_ticks(ticks: RecordedTicks) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """Records that carry a controller output and were sent, and their candump row numbers."""
-    sent = ticks.sent if ticks.sent is not None else np.isfinite(ticks.u).all(axis=1)
-    row = np.cumsum(sent) - 1
-    out = np.flatnonzero(sent & (ticks.kind != SKIP))
+    """Records that carry a controller output and were sent (not a FAILSAFE sequence's
+    command), and their candump row numbers."""
+    row = np.cumsum(ticks.sent) - 1
+    out = np.flatnonzero(ticks.sent & np.isfinite(ticks.u).all(axis=1))
     return out, row[out]
 
 
 def _replay_inputs(
-    ticks: RecordedTicks, controller: Any, actuators: Any
+    ticks: RecordedTicks, core: Any, actuators: Any
 ) -> tuple[FloatArray, FloatArray]:
-    """Feed the ticks to ``controller``: the inputs it produces, N, and their controls (16).
+    """Feed the ticks to the control core: the inputs it sends, N, and their controls (16).
 
-    Both NaN for SKIP ticks.
+    Both NaN where the core sends nothing (its FAILSAFE belongs to the output).
     """
+    from daemon.core import Setpoint
+    from daemon.recorder import TICK_DTYPE
+
     out = np.full((len(ticks), 9), np.nan)
     out_controls = np.full((len(ticks), 16), np.nan)
-    from daemon.state import yaw_fixed_frame
-
-    last_step_s = -math.inf
-    x_ref, frame = np.zeros(12), np.eye(12)
+    row = np.zeros(1, dtype=TICK_DTYPE)[0]
     for k in range(len(ticks)):
-        if ticks.reset[k]:
-            controller.reset()
-            last_step_s = -math.inf
-        kind = ticks.kind[k]
-        if kind == STEP:
-            # As the daemon: the state in the references' coordinates and the yaw-fixed frame.
-            yaw_fixed_frame(ticks.state[k], float(ticks.reference[k, 8]), x_ref, frame)
-            u, _ = controller.step(x_ref, ticks.reference[k], frame=frame)
-            last_step_s = float(ticks.t_s[k])
-        elif kind == HOLD and math.isfinite(last_step_s):
-            u = controller.predicted_input(float(ticks.t_s[k]) - last_step_s)
-        else:
+        for request in ticks.requests.get(k, ()):
+            if isinstance(request, Setpoint):
+                core.set_setpoint(request)
+            else:
+                position, yaw, frame, type_mask = request
+                core.request_setpoint(position, yaw, frame=frame, type_mask=type_mask)
+        state = ticks.state[k]
+        age = float(ticks.state_age_s[k])
+        result = core.tick(
+            float(ticks.t_s[k]),
+            state=state if np.isfinite(state).all() else None,
+            state_age_s=age if math.isfinite(age) else None,
+            link_up=bool(ticks.link_up[k]),
+            row=row,
+        )
+        if result.command is None:
             continue
-        if ticks.sent is not None and not ticks.sent[k]:
-            continue  # solved, as the daemon does outside ACTIVE/HOLD, but nothing was sent
-        u_applied, controls = actuators.command(np.asarray(u, dtype=np.float64))
+        controls = actuators.controls(result.command)
         out_controls[k] = controls
         if ticks.via_tlog:
             # As the recorded side: float32 controls on the wire, decoded back to thrust.
             out[k] = actuators.decode(controls.astype(np.float32).astype(np.float64))
         else:
-            out[k] = u_applied
+            out[k] = row["u"]
     return out, out_controls
 
 
@@ -599,9 +623,13 @@ class _Actuators:
         self._model = model
         self._decode = decode_controls
 
-    def command(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
-        u_applied, controls = self._map.command(u)
-        return np.array(u_applied), controls.copy()
+    @property
+    def map(self) -> Any:
+        """The daemon's :class:`daemon.actuators.ActuatorMap`."""
+        return self._map
+
+    def controls(self, command: Any) -> FloatArray:
+        return np.array(self._map.controls(command))
 
     def decode(self, controls: FloatArray) -> FloatArray:
         p = self._model.params
@@ -641,14 +669,25 @@ def replay(
     ReplayError
         A log holds no tick to replay.
     """
+    from daemon.config import load_config
+    from daemon.core import ControlCore
+    from daemon.supervisor import Plausibility, Supervisor
     from mpc import Controller
 
     cfg = config or default_config(log)
     ticks = recorded_ticks(log, cfg)
     controller = Controller.from_config(cfg)
     actuators = _Actuators(controller.model)
+    daemon_cfg = load_config(cfg)
+    core = ControlCore(
+        controller=controller,
+        actuators=actuators.map,
+        supervisor=Supervisor.from_config(daemon_cfg.supervisor),
+        plausibility=Plausibility.from_config(daemon_cfg.supervisor),
+        reference=daemon_cfg.reference,
+    )
     t0 = time.perf_counter()
-    produced, controls = _replay_inputs(ticks, controller, actuators)
+    produced, controls = _replay_inputs(ticks, core, actuators)
     wall = time.perf_counter() - t0
     index = np.arange(len(ticks))
     mine_out, mine_rows = _output_ticks(ticks)
@@ -688,6 +727,13 @@ def replay(
     both = np.isfinite(produced).all(axis=1) & np.isfinite(reference).all(axis=1)
     dev = np.abs(produced - reference)
     dev[~both] = 0.0
+    # A tick the daemon sent an input on and the replay does not (or the reverse, against its
+    # own log) disagrees in policy: infinitely far.
+    if against is None:
+        lost = np.isfinite(reference).all(axis=1) != np.isfinite(produced).all(axis=1)
+        lost &= ~ticks.synthetic
+        dev[lost] = math.inf
+        both |= lost
     per_tick = dev.max(axis=1) if len(dev) else np.zeros(0)
     compared = int(both.sum())
     if compared:
@@ -702,7 +748,7 @@ def replay(
         source=ticks.source,
         against=str(against) if against is not None else ticks.source,
         config=str(cfg),
-        replayed=int(np.count_nonzero(ticks.kind != SKIP)),
+        replayed=int(np.count_nonzero(np.isfinite(produced).all(axis=1))),
         compared=compared,
         tolerance_n=float(tolerance),
         max_deviation_n=float(per_tick.max()) if compared else 0.0,

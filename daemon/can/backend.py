@@ -17,7 +17,8 @@ stop           (SIGTERM) three ticks' worth of zero thrust / flaps at 0 rad, the
 =============  ==============================================================================
 
 Every command goes through :class:`daemon.actuators.ActuatorMap`'s final clamp first and
-through :class:`daemon.can.node.CanNode`'s integer/float16 clamp after.
+through :class:`daemon.can.node.CanNode`'s integer/float16 clamp after. :class:`CanBackend` is the
+``can`` implementation of :class:`daemon.output.Output`.
 """
 
 from __future__ import annotations
@@ -25,17 +26,22 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 import numpy.typing as npt
 
+from daemon.actuators import ActuatorCommand
+from daemon.can.dsdl import NodeStatus
 from daemon.can.log import CanLogWriter
 from daemon.can.node import CanNode, SilenceChange
 from daemon.can.transport import CanTransport, open_bus
 from daemon.config import CanConfig
 from daemon.errors import LinkError
+from daemon.supervisor import Mode
 
 logger = logging.getLogger(__name__)
 
@@ -43,11 +49,9 @@ FloatArray = npt.NDArray[np.float64]
 STOP_REPEATS = 3
 
 
-def zero_controls() -> FloatArray:
-    """Normalised controls of the safe values: fans at 0 N (−1), flaps at 0 rad."""
-    out = np.zeros(16)
-    out[:3] = -1.0
-    return out
+def zero_command() -> ActuatorCommand:
+    """The safe command: fans at 0 N, flaps at 0 rad."""
+    return ActuatorCommand(np.zeros(3), np.zeros((3, 2)))
 
 
 class CanBackend:
@@ -57,10 +61,12 @@ class CanBackend:
     ----------
     cfg : CanConfig
         ``[can]``.
+    max_thrust_n : float
+        Fan thrust at RawCommand 8191, N (``params.max_fan_thrust_n``).
     max_flap_rad : float
         Flap limit, rad (``params.flap_limit_rad``).
-    failsafe_controls : array (16,)
-        Normalised controls of the FAILSAFE descent command (already through the final clamp).
+    failsafe_command : ActuatorCommand
+        The FAILSAFE descent command (already through the final clamp).
     start_s : float
         Monotonic start time, s.
     """
@@ -69,11 +75,14 @@ class CanBackend:
         self,
         cfg: CanConfig,
         *,
+        max_thrust_n: float,
         max_flap_rad: float,
-        failsafe_controls: FloatArray,
+        failsafe_command: ActuatorCommand,
         start_s: float,
     ) -> None:
         self.cfg = cfg
+        self.name = "can"
+        self.max_thrust_n = float(max_thrust_n)
         self.node = CanNode(
             node_id=cfg.node_id,
             priority=cfg.priority,
@@ -84,11 +93,21 @@ class CanBackend:
             status_timeout_s=cfg.status_timeout_s,
             start_s=start_s,
         )
-        fs = np.asarray(failsafe_controls, dtype=np.float64)
-        if fs.shape != (16,) or not np.isfinite(fs).all():
-            raise ValueError("failsafe_controls must be 16 finite values")
-        self.failsafe_command: FloatArray = np.clip(fs, -1.0, 1.0)
-        self.zero_command = zero_controls()
+        fan = np.asarray(failsafe_command.fan_thrust_n, dtype=np.float64)
+        flap = np.asarray(failsafe_command.flap_rad, dtype=np.float64)
+        if not (fan.shape == (3,) and flap.shape == (3, 2)):
+            raise ValueError("failsafe_command must have 3 fan thrusts and 3×2 flap angles")
+        if not (np.isfinite(fan).all() and np.isfinite(flap).all()):
+            raise ValueError("failsafe_command must be finite")
+        self.failsafe_command = ActuatorCommand(
+            np.clip(fan, 0.0, self.max_thrust_n), np.clip(flap, -max_flap_rad, max_flap_rad)
+        )
+        self.zero_command = zero_command()
+        # The latest esc.Status and actuator.Status, copied into each tick record.
+        self._esc_rpm = np.full(3, math.nan)
+        self._esc_current_a = np.full(3, math.nan)
+        self._esc_age_s = np.full(3, math.nan)
+        self._servo_position_rad = np.full(6, math.nan)
         self.log: CanLogWriter | None = None
         self.transport = CanTransport(
             opener=lambda: open_bus(
@@ -134,10 +153,13 @@ class CanBackend:
                 continue
             self.transport.start(loop, bus)
 
-    def send_stop(self) -> None:
+    def stop(self) -> None:
         """The stop sequence: zero thrust, flaps at 0 rad, ``STOP_REPEATS`` times."""
+        if not self.transport.connected:
+            return
         for _ in range(STOP_REPEATS):
-            self.send_controls(self.zero_command)
+            self.send(self.zero_command, math.nan)
+        logger.info("CAN: zero thrust sent %d times, then silence", STOP_REPEATS)
 
     def close(self) -> None:
         """Drain the send queue (≤ 0.5 s), close the bus and the log."""
@@ -162,20 +184,19 @@ class CanBackend:
         if self.log is not None:
             self.log(msg)
 
-    def send_controls(self, controls: FloatArray) -> bool:
-        """One tick's RawCommand and ArrayCommand from normalised, clamped controls (16,)."""
-        return self.transport.send(self.node.command_frames(controls))
+    def send(self, command: ActuatorCommand, now_s: float) -> bool:
+        """One tick's RawCommand and ArrayCommand."""
+        frames = self.node.physical_frames(
+            command.fan_thrust_n, command.flap_rad, max_thrust_n=self.max_thrust_n
+        )
+        return self.transport.send(frames)
 
     # ------------------------------------------------------------------ FAILSAFE
-    def enter_failsafe(self, now_s: float) -> None:
-        """Start the FAILSAFE sequence clock."""
-        self.failsafe_since_s = now_s
+    def on_mode(self, mode: Mode, now_s: float) -> None:
+        """The supervisor entered ``mode``: FAILSAFE starts the sequence clock, others end it."""
+        self.failsafe_since_s = now_s if mode is Mode.FAILSAFE else math.nan
 
-    def leave_failsafe(self) -> None:
-        """The supervisor left FAILSAFE."""
-        self.failsafe_since_s = math.nan
-
-    def failsafe_controls(self, now_s: float) -> FloatArray | None:
+    def failsafe_due(self, now_s: float) -> ActuatorCommand | None:
         """The FAILSAFE command due at ``now_s`` (None: the sequence is over, send nothing)."""
         since = self.failsafe_since_s
         if math.isnan(since):
@@ -186,6 +207,27 @@ class CanBackend:
         if dt < self.cfg.failsafe_command_s + self.cfg.stop_command_s:
             return self.zero_command
         return None
+
+    def failsafe(self, now_s: float) -> tuple[ActuatorCommand | None, bool]:
+        """A FAILSAFE tick: send the command due, if any; ``(command, sent)``."""
+        command = self.failsafe_due(now_s)
+        if command is None:
+            return None, False
+        return command, self.send(command, now_s)
+
+    def fill_status(self, row: Any, now_s: float) -> None:
+        """The ESCs' and servos' latest status into a tick record."""
+        row["servo_age_s"] = self.node.status_into(
+            now_s,
+            esc_rpm=self._esc_rpm,
+            esc_current_a=self._esc_current_a,
+            esc_age_s=self._esc_age_s,
+            servo_position_rad=self._servo_position_rad,
+        )
+        row["esc_rpm"] = self._esc_rpm
+        row["esc_current_a"] = self._esc_current_a
+        row["esc_age_s"] = self._esc_age_s
+        row["servo_position_rad"] = self._servo_position_rad
 
     # ------------------------------------------------------------------ status
     def node_status(self, now_s: float, *, health: int, mode: int, sub_mode: int) -> bool:
@@ -205,6 +247,42 @@ class CanBackend:
         for ch in changes:
             self.events.append((now_s, ch.describe()))
         return changes
+
+    async def status_loop(
+        self,
+        *,
+        clock: Callable[[], float],
+        mode: Callable[[], Mode],
+        announce: Callable[[int, str], None],
+    ) -> None:
+        """NodeStatus at 1 Hz (health and mode from the supervisor's ``mode()``) and the
+        silent-node watch at 10 Hz, each change logged and ``announce``-d (severity, text)."""
+        k = 0
+        while True:
+            now = clock()
+            for ch in self.silence_changes(now):
+                level = logging.WARNING if ch.silent else logging.INFO
+                logger.log(level, "supervisor event: %s", ch.describe())
+                announce(4 if ch.silent else 6, f"ihmpcd: {ch.describe()}")
+            if k % 10 == 0:
+                m = mode()
+                if m is Mode.FAILSAFE:
+                    health = NodeStatus.HEALTH_ERROR
+                elif m is Mode.HOLD or self.node.silent_mask(now):
+                    health = NodeStatus.HEALTH_WARNING
+                else:
+                    health = NodeStatus.HEALTH_OK
+                operational = m in (Mode.ACTIVE, Mode.HOLD, Mode.FAILSAFE)
+                self.node_status(
+                    now,
+                    health=health,
+                    mode=NodeStatus.MODE_OPERATIONAL
+                    if operational
+                    else NodeStatus.MODE_INITIALIZATION,
+                    sub_mode=int(m),
+                )
+            k += 1
+            await asyncio.sleep(0.1)
 
     def summary(self) -> str:
         """Counters for the exit summary."""

@@ -193,6 +193,14 @@ class CanNode:
         flaps = [float(controls[8 + j]) * self.max_flap_rad for j in range(N_FLAPS)]
         return self.frames(fans, flaps)
 
+    def physical_frames(
+        self, fan_thrust_n: FloatArray, flap_rad: FloatArray, *, max_thrust_n: float
+    ) -> list[CanFrame]:
+        """RawCommand then ArrayCommand frames from a physical command: fan thrusts (3,), N,
+        with RawCommand's 0…8191 spanning 0…``max_thrust_n``; flap angles (3, 2), rad."""
+        fans = [fan_raw_command(2.0 * float(t) / max_thrust_n - 1.0) for t in fan_thrust_n]
+        return self.frames(fans, [float(a) for a in np.asarray(flap_rad).reshape(-1)])
+
     def frames(self, fan_raw: Sequence[int], flap_rad: Sequence[float]) -> list[CanFrame]:
         """Frames of one RawCommand (fan values 0…8191) and one ArrayCommand (flap angles, rad)."""
         cmd = [0] * self._raw_len

@@ -11,20 +11,23 @@ import can
 import numpy as np
 import pytest
 
+from daemon.actuators import ActuatorCommand
 from daemon.can.backend import CanBackend
 from daemon.can.codec import TransferDecoder, TransferEncoder
 from daemon.can.dsdl import SIGNATURES, ArrayCommand, EscStatus, RawCommand
 from daemon.can.log import read_commands, read_statuses
 from daemon.config import CanConfig
+from daemon.supervisor import Mode
 
 LIMIT = math.radians(12.0)
 
 
 def _backend(channel: str, **kw: object) -> CanBackend:
     cfg = CanConfig(interface="virtual", channel=channel, **kw)  # type: ignore[arg-type]
-    fs = np.zeros(16)
-    fs[:3] = 0.9 * (2 * 26.16 / 40 - 1)
-    return CanBackend(cfg, max_flap_rad=LIMIT, failsafe_controls=fs, start_s=time.monotonic())
+    fs = ActuatorCommand(np.full(3, 0.9 * 26.16), np.zeros((3, 2)))
+    return CanBackend(
+        cfg, max_thrust_n=40.0, max_flap_rad=LIMIT, failsafe_command=fs, start_s=time.monotonic()
+    )
 
 
 async def _until(pred, timeout_s: float = 2.0) -> None:  # type: ignore[no-untyped-def]
@@ -42,11 +45,11 @@ def test_commands_out_status_in_foreign_counted_and_recorded(tmp_path: Path) -> 
         peer = can.Bus(interface="virtual", channel="t1")
         try:
             await _until(lambda: be.transport.connected)
-            controls = np.zeros(16)
-            controls[:3] = (-1.0, 0.0, 1.0)
-            controls[8:14] = np.linspace(-1, 1, 6)
+            command = ActuatorCommand(
+                np.array([0.0, 20.0, 40.0]), (np.linspace(-1, 1, 6) * LIMIT).reshape(3, 2)
+            )
             for _ in range(3):
-                assert be.send_controls(controls)
+                assert be.send(command, 0.0)
             dec = TransferDecoder(SIGNATURES)
             got = []
             t0 = time.monotonic()
@@ -102,7 +105,7 @@ def test_stop_sends_zero_thrust_three_times() -> None:
         peer = can.Bus(interface="virtual", channel="t4")
         task = asyncio.create_task(be.maintain())
         await _until(lambda: be.transport.connected)
-        be.send_stop()
+        be.stop()
         be.close()
         task.cancel()
         got = []
@@ -121,12 +124,15 @@ def test_stop_sends_zero_thrust_three_times() -> None:
 
 def test_failsafe_sequence_then_silence() -> None:
     be = _backend("t2", failsafe_command_s=0.5, stop_command_s=0.1)
-    assert be.failsafe_controls(0.0) is None
-    be.enter_failsafe(10.0)
-    descent = be.failsafe_controls(10.2)
-    assert descent is not None and (descent[8:] == 0).all() and (descent[:3] > -1).all()
-    stop = be.failsafe_controls(10.55)
-    assert stop is not None and (stop[:3] == -1).all() and (stop[3:] == 0).all()
-    assert be.failsafe_controls(10.61) is None
-    be.leave_failsafe()
-    assert be.failsafe_controls(10.2) is None
+    assert be.failsafe_due(0.0) is None and be.failsafe(0.0) == (None, False)
+    be.on_mode(Mode.FAILSAFE, 10.0)
+    descent = be.failsafe_due(10.2)
+    assert descent is not None and (descent.flap_rad == 0).all()
+    np.testing.assert_allclose(descent.fan_thrust_n, 0.9 * 26.16)
+    command, sent = be.failsafe(10.2)  # no bus open: due, but not written
+    assert command is descent and not sent
+    stop = be.failsafe_due(10.55)
+    assert stop is not None and (stop.fan_thrust_n == 0).all() and (stop.flap_rad == 0).all()
+    assert be.failsafe_due(10.61) is None
+    be.on_mode(Mode.ACTIVE, 10.7)
+    assert be.failsafe_due(10.2) is None

@@ -53,7 +53,7 @@ def _inject(src: Path, dst: Path, index: int, input_index: int, delta_n: float) 
 def tampered(tmp_path: Path) -> tuple[Path, int]:
     src = GOLDEN / "setpoint_shift" / "ticks.ihtl"
     ticks = recorded_ticks(src)
-    steps = np.flatnonzero(ticks.kind == 0)
+    steps = np.flatnonzero(ticks.sent & np.isfinite(ticks.u).all(axis=1))
     index = int(steps[len(steps) // 2])
     folder = tmp_path / "tampered"
     folder.mkdir()

@@ -13,7 +13,7 @@ import can
 import numpy as np
 import pytest
 
-from daemon.can.backend import CanBackend
+from daemon.can.backend import CanBackend, zero_command
 from daemon.can.codec import TransferDecoder, TransferEncoder
 from daemon.can.dsdl import SIGNATURES, ActuatorStatus, EscStatus, NodeStatus, RawCommand
 from daemon.config import CanConfig
@@ -54,8 +54,8 @@ def test_nodes_follow_commands_and_time_out() -> None:
     bus = _emulator()
     bus.receive(b"S8\rO\r", 0.0)
     be = CanBackend(
-        CanConfig(interface="virtual"), max_flap_rad=LIMIT, failsafe_controls=np.zeros(16),
-        start_s=0.0,
+        CanConfig(interface="virtual"), max_thrust_n=40.0, max_flap_rad=LIMIT,
+        failsafe_command=zero_command(), start_s=0.0,
     )  # fmt: skip
     controls = np.zeros(16)
     controls[:3] = (-1.0, 0.0, 1.0)
@@ -179,7 +179,8 @@ def test_daemon_reader_on_slcan_does_not_stall_the_tick(tmp_path: Path) -> None:
     async def main() -> tuple[list[float], list[float], int]:
         be = CanBackend(
             CanConfig(interface="slcan", channel=str(tmp_path / "can")),
-            max_flap_rad=LIMIT, failsafe_controls=np.zeros(16), start_s=time.monotonic(),
+            max_thrust_n=40.0, max_flap_rad=LIMIT, failsafe_command=zero_command(),
+            start_s=time.monotonic(),
         )  # fmt: skip
         task = asyncio.create_task(be.maintain())
         t0 = time.monotonic()

@@ -1,0 +1,279 @@
+"""The daemon's control core: one pure tick, the reference, the supervisor.
+
+:meth:`ControlCore.tick` takes what the I/O shell observed — the time, the freshest state and
+its age, whether the autopilot link is up — and returns what to do: the supervisor's transition,
+the physical command to send (ACTIVE and HOLD) or whether FAILSAFE owns the output, and the tick
+record filled in place. It has no I/O and no clock of its own, so the daemon, ``ihmpc replay``
+and the unit tests drive the same code tick by tick.
+
+Per tick:
+
+1. with a fresh state, its deviation from the requested set-point (yaw-fixed frame) and the
+   plausibility check (:class:`daemon.supervisor.Plausibility`);
+2. the supervisor steps (link, state age, plausibility, controller health, and whether the last
+   solve gave a new certified plan);
+3. on every valid (fresh, plausible) state in every mode but WAIT_LINK, the controller solves
+   (docs/algorithm.md §6–7) with the state in NED/unwrapped-yaw coordinates, the requested
+   reference and the yaw-fixed rotation; in HOLD without a valid state the last plan's
+   predicted input;
+4. in ACTIVE and HOLD, the input → :class:`daemon.actuators.ActuatorMap` (final clamp) →
+   :class:`daemon.actuators.ActuatorCommand`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from daemon.actuators import ActuatorCommand, ActuatorMap
+from daemon.config import ReferenceConfig
+from daemon.recorder import TickStatus
+from daemon.state import wrap_pi, yaw_fixed_frame
+from daemon.supervisor import Mode, Plausibility, Supervisor, Transition
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+__all__ = ["ControlCore", "Setpoint", "TickResult"]
+
+_POSITION_IGNORE = 0b111
+_YAW_IGNORE = 1 << 10
+MAV_FRAME_LOCAL_NED = 1
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """The reference the controller tracks.
+
+    Attributes
+    ----------
+    position_ned_m : tuple of 3 floats
+        Set-point position, NED, m.
+    yaw_rad : float
+        Reference yaw, rad, in [−π, π].
+    """
+
+    position_ned_m: tuple[float, float, float]
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one tick decided.
+
+    Attributes
+    ----------
+    mode : Mode
+        The supervisor's mode after this tick's step.
+    transition : Transition or None
+        The transition it made, if any.
+    command : ActuatorCommand or None
+        The command to send now (ACTIVE and HOLD), None if nothing is to be sent by the core.
+    failsafe : bool
+        FAILSAFE: the output's own FAILSAFE behaviour decides what, if anything, goes out.
+    """
+
+    mode: Mode
+    transition: Transition | None
+    command: ActuatorCommand | None
+    failsafe: bool
+
+
+class ControlCore:
+    """The reference, the supervisor and the controller, stepped by :meth:`tick`.
+
+    Parameters
+    ----------
+    controller : object
+        ``mpc.Controller`` (``step(x, reference, frame=)``, ``predicted_input``, ``reset``).
+    actuators : ActuatorMap
+        Thrust vectors → clamped physical command.
+    supervisor : Supervisor
+        The state machine.
+    plausibility : Plausibility
+        The box of plausible states.
+    reference : ReferenceConfig
+        The start set-point and the box of accepted set-points.
+    """
+
+    def __init__(
+        self,
+        *,
+        controller: Any,
+        actuators: ActuatorMap,
+        supervisor: Supervisor,
+        plausibility: Plausibility,
+        reference: ReferenceConfig,
+    ) -> None:
+        self.ctrl = controller
+        self.actuators = actuators
+        self.supervisor = supervisor
+        self.plausibility = plausibility
+        self.reference_config = reference
+        self.setpoint = Setpoint(tuple(reference.position_ned_m), float(reference.yaw_rad))  # type: ignore[arg-type]
+        self.reference_vector = np.zeros(12)
+        """Requested reference: NED position, zero velocity/roll/pitch/rates, unwrapped yaw."""
+        self.reference_vector[0:3] = self.setpoint.position_ned_m
+        self.reference_vector[8] = self.setpoint.yaw_rad
+        self._x = np.zeros(12)
+        self._x_ref = np.zeros(12)
+        self._frame = np.eye(12)
+        self._last_step_s = -math.inf
+        self._controller_ok = True
+        self._plan_certified = False
+        self.controller_errors = 0
+
+    # ------------------------------------------------------------------ reference
+    def request_setpoint(
+        self,
+        position_ned_m: tuple[float, float, float],
+        yaw_rad: float,
+        *,
+        frame: int,
+        type_mask: int,
+    ) -> str | None:
+        """A set-point from a peer (SET_POSITION_TARGET_LOCAL_NED's fields).
+
+        Returns None when it is accepted (or equal to the current one), else why it is
+        refused. With YAW_IGNORE in ``type_mask`` the current yaw is kept.
+        """
+        cfg = self.reference_config
+        if not cfg.accept_setpoints:
+            return "setpoints disabled"
+        if frame != MAV_FRAME_LOCAL_NED:
+            return f"frame {frame} not LOCAL_NED"
+        if type_mask & _POSITION_IGNORE:
+            return "no position"
+        yaw = self.setpoint.yaw_rad if type_mask & _YAW_IGNORE else float(yaw_rad)
+        if not all(math.isfinite(v) for v in (*position_ned_m, yaw)):
+            return "not finite"
+        lo, hi = cfg.box_min_ned_m, cfg.box_max_ned_m
+        if not all(lo[i] <= position_ned_m[i] <= hi[i] for i in range(3)):
+            return "outside the box"
+        self.set_setpoint(Setpoint(position_ned_m, math.remainder(yaw, 2 * math.pi)))
+        return None
+
+    def set_setpoint(self, setpoint: Setpoint) -> bool:
+        """Make ``setpoint`` the requested reference (no checks); whether it changed."""
+        if setpoint == self.setpoint:
+            return False
+        self.setpoint = setpoint
+        yaw_prev = float(self.reference_vector[8])
+        self.reference_vector = np.zeros(12)
+        self.reference_vector[0:3] = setpoint.position_ned_m
+        # Unwrapped: a set-point yaw from 3.1 to −3.1 rad is a small turn for the governor.
+        self.reference_vector[8] = yaw_prev + wrap_pi(setpoint.yaw_rad - yaw_prev)
+        return True
+
+    # ------------------------------------------------------------------ the tick
+    def tick(
+        self,
+        now_s: float,
+        *,
+        state: FloatArray | None,
+        state_age_s: float | None,
+        link_up: bool,
+        row: Any,
+    ) -> TickResult:
+        """One tick.
+
+        Parameters
+        ----------
+        now_s : float
+            Tick time (monotonic), s.
+        state : ndarray (12,) or None
+            The freshest absolute state (:func:`daemon.state.state_vector` layout), None if none.
+        state_age_s : float or None
+            Its age, s.
+        link_up : bool
+            The autopilot's HEARTBEAT is recent.
+        row : structured scalar of ``daemon.recorder.TICK_DTYPE``
+            Filled with everything but ``sent``, ``latency_s``, timing and output status.
+        """
+        sup = self.supervisor
+        fresh = state is not None and sup.is_fresh(state_age_s)
+        implausible = None
+        x = self._x
+        if fresh:
+            assert state is not None
+            yaw_fixed_frame(state, float(self.reference_vector[8]), self._x_ref, self._frame)
+            # The deviation from the requested set-point, yaw-fixed frame (logged, checked).
+            np.dot(self._frame, self._x_ref - self.reference_vector, out=x)
+            implausible = self.plausibility.check(x)
+        transition = sup.update(
+            now_s,
+            link_up=link_up,
+            state_age_s=state_age_s,
+            controller_ok=self._controller_ok,
+            plan_certified=self._plan_certified,
+            implausible=implausible,
+        )
+        mode = sup.mode
+        if transition is not None and transition.new is Mode.FAILSAFE:
+            self._last_step_s = -math.inf  # never resume an old prediction
+            self.ctrl.reset()
+        status = TickStatus.NONE
+        cost = solve_s = math.nan
+        iterations = 0
+        certified = False
+        u = None
+        effective = None
+        self._plan_certified = False
+        if fresh and implausible is None and mode is not Mode.WAIT_LINK:
+            try:
+                u, sol = self.ctrl.step(self._x_ref, self.reference_vector, frame=self._frame)
+            except Exception:
+                self.controller_errors += 1
+                self._controller_ok = False
+                u = None
+                if self.controller_errors <= 10 or self.controller_errors % 1000 == 0:
+                    logger.exception("controller step raised (%d)", self.controller_errors)
+            else:
+                self._controller_ok = True
+                self._last_step_s = now_s
+                status = TickStatus.of(sol.status)
+                cost = float(sol.cost)
+                solve_s = float(sol.solve_time_s)
+                iterations = int(sol.iterations)
+                certified = bool(sol.certified)
+                self._plan_certified = certified
+                effective = sol.effective_reference
+        command = None
+        if sup.outputs_enabled:
+            if u is None and math.isfinite(self._last_step_s):
+                try:
+                    u = self.ctrl.predicted_input(now_s - self._last_step_s)
+                    status = TickStatus.HOLD
+                except Exception:
+                    self.controller_errors += 1
+                    logger.exception("predicted_input raised")
+            if u is not None:
+                u_applied, command = self.actuators.command(np.asarray(u, dtype=np.float64))
+                row["u"] = u_applied
+                row["actuators"] = self.actuators.controls(command)
+        if command is None:
+            row["u"] = math.nan
+            row["actuators"] = math.nan
+        row["t_s"] = now_s
+        row["mode"] = int(mode)
+        row["status"] = int(status)
+        row["certified"] = certified
+        row["iterations"] = iterations
+        row["solve_time_s"] = solve_s
+        row["state_age_s"] = math.nan if state_age_s is None else state_age_s
+        row["cost"] = cost
+        if state is not None:
+            row["state"] = state
+            row["x"] = x  # the last fresh state's deviation
+        else:
+            row["state"] = math.nan
+            row["x"] = math.nan
+        row["reference"] = self.reference_vector
+        row["effective_reference"] = math.nan if effective is None else effective
+        return TickResult(mode, transition, command, mode is Mode.FAILSAFE)

@@ -1,0 +1,458 @@
+"""The daemon's MAVLink role: what it says to the autopilot and what it makes of the answers.
+
+:class:`MavlinkRole` owns the sans-I/O codec and everything the daemon does per MAVLink
+message, and nothing else: no supervisor, no controller, no serial port. Bytes come in
+through :meth:`MavlinkRole.feed` (the transport's reader callback), frames go out through
+an injected link (``connected`` and ``write``: :class:`daemon.transport.SerialTransport`,
+or :class:`daemon.memlink.MemoryLink` in tests), time through injected clocks and an
+injected ``sleep``, so a unit test drives it message by message.
+
+Incoming, from the configured autopilot system/component only:
+
+* ODOMETRY, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HIGHRES_IMU → the
+  :class:`~daemon.state.StateEstimator`; each new state calls ``on_state(t_rx_s)`` (the
+  ticker's notify/observe), and an autopilot reboot (its boot clock going back) asks for
+  the streams again;
+* HEARTBEAT (not type 18, our own kind): link up, armed flag, PX4 main mode
+  (``custom_mode`` bits 16–23); the first after a silence longer than ``link_timeout_s``
+  asks for the streams;
+* COMMAND_ACK completes the pending :meth:`MavlinkRole.command`;
+* TIMESYNC: a request (``tc1 = 0``) is answered, the answer to our own gives the RTT.
+
+From anyone, SET_POSITION_TARGET_LOCAL_NED addressed to us is handed to
+``on_position_target`` as it is (the control core validates it). Everything else
+(COMMAND_LONG to us included) is recorded and ignored.
+
+Background loops (run each as a named task): :meth:`~MavlinkRole.heartbeat_loop`,
+:meth:`~MavlinkRole.streams_loop`, :meth:`~MavlinkRole.timesync_loop`,
+:meth:`~MavlinkRole.offboard_loop`.
+
+One class of ~450 lines (a third of it docstrings), not several: every part shares the
+codec's sequence numbers, the link state and the pending commands.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink
+
+from daemon.codec import CodecCounters, MavlinkCodec
+from daemon.config import MavlinkConfig, OffboardConfig
+from daemon.state import (
+    MSG_ATTITUDE_QUATERNION,
+    MSG_HIGHRES_IMU,
+    MSG_LOCAL_POSITION_NED,
+    MSG_ODOMETRY,
+    StateEstimator,
+)
+
+logger = logging.getLogger(__name__)
+
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+PX4_MAIN_MODE_OFFBOARD = 6
+MAV_RESULT_ACCEPTED = 0
+MAV_FRAME_LOCAL_NED = 1
+#: SET_POSITION_TARGET_LOCAL_NED type_mask bits: x, y, z ignored; yaw ignored.
+POSITION_TARGET_POSITION_IGNORE = 0b111
+POSITION_TARGET_YAW_IGNORE = 1 << 10
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_NOTICE = 5
+MAV_SEVERITY_INFO = 6
+STATUSTEXT_MAX_BYTES = 50
+
+_STATE_IDS = frozenset(
+    (MSG_ODOMETRY, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED, MSG_HIGHRES_IMU)
+)
+_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
+_TIMESYNC = mavlink.MAVLINK_MSG_ID_TIMESYNC
+_POSITION_TARGET = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+
+#: ``on_position_target(position_ned_m, yaw_rad, coordinate_frame, type_mask)``; yaw None
+#: when YAW_IGNORE is set. Nothing is checked: the frame, the mask and finiteness are the
+#: caller's to validate.
+PositionTargetCallback = Callable[[tuple[float, float, float], float | None, int, int], None]
+
+
+class Link(Protocol):
+    """What the role needs of a transport."""
+
+    @property
+    def connected(self) -> bool:
+        """Whether the device is open now."""
+        ...
+
+    def write(self, frame: bytes) -> bool:
+        """Write one complete frame without blocking; False when it was dropped."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class CommandResult:
+    """Outcome of one COMMAND_LONG.
+
+    Attributes
+    ----------
+    command : int
+        MAV_CMD id.
+    result : int or None
+        MAV_RESULT of the ACK; None when no ACK came after all retries.
+    attempts : int
+        Sends.
+    """
+
+    command: int
+    result: int | None
+    attempts: int
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the autopilot accepted it."""
+        return self.result == MAV_RESULT_ACCEPTED
+
+
+class MavlinkRole:
+    """The companion's MAVLink endpoint (see the module docstring).
+
+    Parameters
+    ----------
+    config : MavlinkConfig
+        ``[mavlink]``: identities, streams, command timeout and retries, TIMESYNC period.
+    link : Link
+        Where frames are written (``connected``, ``write(frame) -> bool``).
+    link_timeout_s : float
+        No autopilot HEARTBEAT for longer than this: link down, s (``[supervisor]``).
+    healthy : callable
+        ``healthy(now_s)``: whether the loop deserves a HEARTBEAT now.
+    record : callable
+        ``record(frame, t_unix_s)`` for every frame received and sent (the .tlog).
+    on_state : callable
+        ``on_state(t_rx_s)`` after each new vehicle state (monotonic receive time, s).
+    on_position_target : callable
+        See :data:`PositionTargetCallback`.
+    estimator : StateEstimator, optional
+        Default: a new one for ``config.state_source``; if given, its source must match.
+    offboard : OffboardConfig, optional
+        ``[offboard]`` for :meth:`offboard_loop` (default: disabled).
+    supervisor_active, streaming_since_s : callable, optional
+        For :meth:`offboard_loop`: whether the supervisor is ACTIVE, and since when
+        (monotonic, s; NaN: not streaming) setpoints have been sent without a gap.
+        Required when ``offboard.enable``.
+    clock : callable
+        Monotonic clock, s (the loops' ``now``).
+    clock_ns : callable
+        Monotonic clock, ns (TIMESYNC stamps).
+    unix_clock : callable
+        Wall clock, s since the epoch (record stamps).
+    sleep : callable
+        ``await sleep(delay_s)`` in the loops (a test passes a fake one).
+    """
+
+    def __init__(
+        self,
+        *,
+        config: MavlinkConfig,
+        link: Link,
+        link_timeout_s: float,
+        healthy: Callable[[float], bool],
+        record: Callable[[bytes | bytearray, float], None],
+        on_state: Callable[[float], None],
+        on_position_target: PositionTargetCallback,
+        estimator: StateEstimator | None = None,
+        offboard: OffboardConfig | None = None,
+        supervisor_active: Callable[[], bool] | None = None,
+        streaming_since_s: Callable[[], float] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        unix_clock: Callable[[], float] = time.time,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+    ) -> None:
+        if not link_timeout_s > 0.0:
+            raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
+        if estimator is None:
+            estimator = StateEstimator(config.state_source)
+        elif estimator.source != config.state_source:
+            raise ValueError(
+                f"estimator source {estimator.source!r} is not [mavlink] state_source"
+                f" {config.state_source!r}"
+            )
+        offboard = offboard if offboard is not None else OffboardConfig()
+        if offboard.enable and (supervisor_active is None or streaming_since_s is None):
+            raise ValueError("[offboard] enable needs supervisor_active and streaming_since_s")
+        self.config = config
+        self.link = link
+        self.link_timeout_s = link_timeout_s
+        self.estimator = estimator
+        self.offboard = offboard
+        self.sysid = config.autopilot_system_id  # a companion speaks as its autopilot's system
+        self.compid = config.component_id
+        self.autopilot = (config.autopilot_system_id, config.autopilot_component_id)
+        self.codec = MavlinkCodec(system_id=self.sysid, component_id=self.compid)
+        self._healthy = healthy
+        self._record = record
+        self._on_state = on_state
+        self._on_position_target = on_position_target
+        self._supervisor_active = supervisor_active or (lambda: False)
+        self._streaming_since_s = streaming_since_s or (lambda: math.nan)
+        self._clock = clock
+        self._clock_ns = clock_ns
+        self._unix_clock = unix_clock
+        self._sleep = sleep
+        # Link and autopilot status.
+        self._hb_rx_s = -math.inf
+        self.autopilot_armed = False
+        self.autopilot_main_mode = -1
+        self._reboots_seen = estimator.reboots
+        self._streams_wanted = asyncio.Event()
+        self._pending: dict[int, asyncio.Future[int]] = {}
+        self.stream_results: dict[int, CommandResult] = {}
+        self.rtt_s = math.nan
+        self._timesync_sent_ns = 0
+        # SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, encoded once and refilled each tick.
+        self._actuator_msgs = [
+            self.codec.mav.set_actuator_control_target_encode(
+                0, g, self.autopilot[0], self.autopilot[1], [0.0] * 8
+            )
+            for g in (0, 1)
+        ]
+
+    # ================================================================= status
+    @property
+    def counters(self) -> CodecCounters:
+        """The codec's counters now (frames in and out, CRC errors, garbage)."""
+        return self.codec.counters
+
+    @property
+    def heartbeat_rx_s(self) -> float:
+        """Receive time of the autopilot's last HEARTBEAT, monotonic s (−inf: none)."""
+        return self._hb_rx_s
+
+    def link_up(self, now_s: float) -> bool:
+        """The device is open and the autopilot's HEARTBEAT is recent."""
+        return self.link.connected and now_s - self._hb_rx_s <= self.link_timeout_s
+
+    def stream_ids(self) -> list[int]:
+        """Message ids whose rate is requested."""
+        if self.config.state_source == "odometry":
+            return [MSG_ODOMETRY]
+        return [MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED, MSG_HIGHRES_IMU]
+
+    # ================================================================= input
+    def on_connection(self, connected: bool) -> None:
+        """The transport opened or closed the device."""
+        if connected:
+            self.codec.reset()
+        else:
+            self._hb_rx_s = -math.inf
+            for fut in self._pending.values():
+                if not fut.done():
+                    fut.cancel()
+
+    def feed(self, data: bytes, t_rx_s: float) -> None:
+        """Parse received bytes and act on each complete message (the hot path).
+
+        Parameters
+        ----------
+        data : bytes
+            Bytes as read; frames may be split or surrounded by garbage.
+        t_rx_s : float
+            Monotonic time of the read, s.
+        """
+        msgs = self.codec.feed(data)
+        if not msgs:
+            return
+        wall = self._unix_clock()
+        record = self._record
+        ap_sys, ap_comp = self.autopilot
+        for m in msgs:
+            record(m.get_msgbuf(), wall)
+            mid = m.get_msgId()
+            if m.get_srcSystem() == ap_sys and m.get_srcComponent() == ap_comp:
+                if mid in _STATE_IDS:
+                    est = self.estimator
+                    if est.update(m, t_rx_s) is not None:
+                        if est.reboots != self._reboots_seen:
+                            self._reboots_seen = est.reboots
+                            self._streams_wanted.set()
+                        self._on_state(t_rx_s)
+                elif mid == _HEARTBEAT:
+                    self._on_heartbeat(m, t_rx_s)
+                elif mid == _COMMAND_ACK:
+                    fut = self._pending.get(m.command)
+                    if fut is not None and not fut.done():
+                        fut.set_result(int(m.result))
+                elif mid == _TIMESYNC:
+                    self._on_timesync(m)
+            if mid == _POSITION_TARGET:
+                self._on_position_target_msg(m)
+
+    def _on_heartbeat(self, m: Any, t_rx_s: float) -> None:
+        if m.type == MAV_TYPE_ONBOARD_CONTROLLER:
+            return
+        if t_rx_s - self._hb_rx_s > self.link_timeout_s:
+            logger.info("autopilot %d/%d heartbeat: link up", *self.autopilot)
+            self._streams_wanted.set()
+        self._hb_rx_s = t_rx_s
+        self.autopilot_armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        self.autopilot_main_mode = (int(m.custom_mode) >> 16) & 0xFF
+
+    def _on_timesync(self, m: Any) -> None:
+        if m.tc1 == 0:  # a request from the autopilot: answer with our clock
+            self.send(self.codec.mav.timesync_encode(self._clock_ns(), m.ts1))
+        elif m.ts1 == self._timesync_sent_ns:
+            self.rtt_s = (self._clock_ns() - m.ts1) * 1e-9
+
+    def _on_position_target_msg(self, m: Any) -> None:
+        if m.target_system != self.sysid or m.target_component != self.compid:
+            return
+        mask = int(m.type_mask)
+        yaw = None if mask & POSITION_TARGET_YAW_IGNORE else float(m.yaw)
+        self._on_position_target(
+            (float(m.x), float(m.y), float(m.z)), yaw, int(m.coordinate_frame), mask
+        )
+
+    # ================================================================= output
+    def send(self, msg: Any) -> bool:
+        """Encode, record and write one message; False when the link dropped it."""
+        frame = self.codec.encode(msg)
+        self._record(frame, self._unix_clock())
+        return self.link.write(frame)
+
+    def send_statustext(self, severity: int, text: str) -> None:
+        """One STATUSTEXT (UTF-8, cut to 50 bytes), only while the device is open."""
+        if self.link.connected:
+            self.send(
+                self.codec.mav.statustext_encode(severity, text.encode()[:STATUSTEXT_MAX_BYTES])
+            )
+
+    def send_actuator_targets(self, controls: npt.NDArray[np.float64], now_s: float) -> bool:
+        """SET_ACTUATOR_CONTROL_TARGET groups 0 then 1 (controls 0–7, 8–15).
+
+        Parameters
+        ----------
+        controls : ndarray, shape (16,)
+            Normalised controls, already mapped and clamped.
+        now_s : float
+            The tick's time, s (sent as ``time_usec``).
+
+        Returns
+        -------
+        bool
+            Whether both frames were written.
+        """
+        t_us = int(now_s * 1e6)
+        ok = True
+        for g, msg in enumerate(self._actuator_msgs):
+            msg.time_usec = t_us
+            msg.controls = controls[8 * g : 8 * g + 8].tolist()
+            ok = self.send(msg) and ok
+        return ok
+
+    async def command(self, command: int, *params: float) -> CommandResult:
+        """Send a COMMAND_LONG to the autopilot and wait for its COMMAND_ACK, with retries.
+
+        A link going down cancels the wait and the next attempt follows at once; the
+        task itself being cancelled re-raises.
+
+        Parameters
+        ----------
+        command : int
+            MAV_CMD id.
+        *params : float
+            param1 … param7 (missing ones are 0).
+        """
+        p = [*params, *([0.0] * (7 - len(params)))]
+        loop = asyncio.get_running_loop()
+        attempts = 0
+        for attempt in range(self.config.command_retries + 1):
+            fut: asyncio.Future[int] = loop.create_future()
+            self._pending[command] = fut
+            attempts += 1
+            self.send(self.codec.mav.command_long_encode(*self.autopilot, command, attempt, *p))
+            try:
+                result = await asyncio.wait_for(fut, self.config.command_timeout_s)
+            except (TimeoutError, asyncio.CancelledError) as exc:
+                task = asyncio.current_task()
+                if isinstance(exc, asyncio.CancelledError) and task and task.cancelling():
+                    raise  # we are being cancelled (not just the link going down)
+                continue
+            finally:
+                self._pending.pop(command, None)
+            return CommandResult(command, result, attempts)
+        return CommandResult(command, None, attempts)
+
+    # ================================================================= loops
+    async def heartbeat_loop(self) -> None:
+        """HEARTBEAT (onboard controller) at 1 Hz, while the device is open and healthy."""
+        while True:
+            await self._sleep(1.0)
+            if self.link.connected and self._healthy(self._clock()):
+                self.send(
+                    self.codec.mav.heartbeat_encode(
+                        MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+                    )
+                )
+
+    async def streams_loop(self) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL per state stream on link-up and after a reboot."""
+        if not self.config.request_streams:
+            return
+        interval_us = 1e6 / self.config.stream_rate_hz
+        while True:
+            await self._streams_wanted.wait()
+            self._streams_wanted.clear()
+            for mid in self.stream_ids():
+                res = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, mid, interval_us)
+                self.stream_results[mid] = res
+                if res.accepted:
+                    logger.info("stream %d at %.0f Hz: accepted", mid, 1e6 / interval_us)
+                else:
+                    logger.warning(
+                        "stream %d at %.0f Hz: %s after %d tries",
+                        mid,
+                        1e6 / interval_us,
+                        "no ACK" if res.result is None else f"result {res.result}",
+                        res.attempts,
+                    )
+
+    async def timesync_loop(self) -> None:
+        """A TIMESYNC request every ``timesync_period_s`` while the device is open."""
+        while True:
+            await self._sleep(self.config.timesync_period_s)
+            if self.link.connected:
+                self._timesync_sent_ns = self._clock_ns()
+                self.send(self.codec.mav.timesync_encode(0, self._timesync_sent_ns))
+
+    async def offboard_loop(self) -> None:
+        """Once ACTIVE and streaming for ``stream_before_s``: OFFBOARD, then arm if asked."""
+        oc = self.offboard
+        while True:
+            await self._sleep(0.1)
+            now = self._clock()
+            since = self._streaming_since_s()
+            if not self._supervisor_active() or not now - since >= oc.stream_before_s:
+                continue
+            if self.autopilot_main_mode != PX4_MAIN_MODE_OFFBOARD:
+                res = await self.command(MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_MODE_OFFBOARD)
+                logger.info("DO_SET_MODE OFFBOARD: %s", res)
+                await self._sleep(oc.retry_period_s)
+            elif oc.arm and not self.autopilot_armed:
+                res = await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                logger.info("ARM: %s", res)
+                await self._sleep(oc.retry_period_s)
