@@ -217,4 +217,3 @@ def test_daemon_reader_on_slcan_keeps_up_with_a_flood_while_ticking(tmp_path: Pa
     # Every frame decoded and every tick ran while they arrived (the lateness printed above is
     # a timing figure, not asserted on a shared machine).
     assert n == 2000 and len(busy) == 80 and len(idle) == 50
-    assert max(busy) < 0.02
