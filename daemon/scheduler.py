@@ -264,3 +264,16 @@ class LockstepTicker:
         self._index += 1
         self.ticks += 1
         return timing
+
+
+def make_ticker(
+    *, lockstep: bool, period_s: float, state_stale_s: float
+) -> DeadlineScheduler | LockstepTicker:
+    """The daemon's tick source: on each new state (lockstep), or the phase-locked clock grid
+    with deadlines 2.5 ms behind the states (a margin for their jitter) and a state up to half
+    a period before a deadline starting its tick at once."""
+    if lockstep:
+        return LockstepTicker(state_stale_s)
+    return DeadlineScheduler(
+        period_s, phase_offset_s=0.25 * period_s, release_window_s=0.5 * period_s
+    )

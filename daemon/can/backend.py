@@ -34,7 +34,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from daemon.actuators import ActuatorCommand
+from daemon.actuators import ActuatorCommand, ActuatorMap
 from daemon.can.dsdl import NodeStatus
 from daemon.can.log import CanLogWriter
 from daemon.can.node import CanNode, SilenceChange
@@ -123,6 +123,19 @@ class CanBackend:
         self.failsafe_since_s = math.nan
         self.events: list[tuple[float, str]] = []
         self.transfers_rx = 0
+
+    @classmethod
+    def for_actuators(cls, cfg: CanConfig, actuators: ActuatorMap, *, start_s: float) -> CanBackend:
+        """The backend of a vehicle's actuator map: its limits, and the FAILSAFE descent
+        command — the trim scaled by ``failsafe_thrust_fraction``, through the final clamp."""
+        _, failsafe = actuators.command(actuators.trim_u * cfg.failsafe_thrust_fraction)
+        return cls(
+            cfg,
+            max_thrust_n=actuators.max_thrust_n,
+            max_flap_rad=actuators.max_flap_rad,
+            failsafe_command=failsafe,
+            start_s=start_s,
+        )
 
     # ------------------------------------------------------------------ lifecycle
     def start_recording(self, directory: Path | None, stem: str) -> None:

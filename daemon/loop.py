@@ -1,0 +1,249 @@
+"""The control task: ticks from the scheduler through the control core to the output.
+
+:class:`ControlLoop` is the I/O shell around :class:`daemon.core.ControlCore`: on each tick it
+takes the freshest state (and its age) from the estimator, steps the core, sends the command
+through the :class:`daemon.output.Output` (or lets the output run its FAILSAFE), completes the
+tick record (timing, sent, latency, the output's status) and commits it, announces supervisor
+transitions (log line and STATUSTEXT, through a token bucket), pings the systemd watchdog only
+for an on-time tick, and keeps the status period's statistics.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from daemon.actuators import ActuatorMap
+from daemon.core import ControlCore
+from daemon.notify import Notifier
+from daemon.output import Output
+from daemon.recorder import Recorder
+from daemon.scheduler import DeadlineScheduler, LockstepTicker, TickTiming
+from daemon.state import StateEstimator, state_vector
+from daemon.supervisor import EventLimiter, Mode, Transition
+
+logger = logging.getLogger(__name__)
+
+_SEVERITY = {Mode.WAIT_LINK: 5, Mode.WAIT_STATE: 5, Mode.ACTIVE: 6, Mode.HOLD: 4, Mode.FAILSAFE: 2}
+"""STATUSTEXT severity per mode: NOTICE, INFO (ACTIVE), WARNING (HOLD), CRITICAL (FAILSAFE)."""
+
+
+class _Window:
+    """Per-status-period timing statistics of the tick (no allocation per tick)."""
+
+    __slots__ = ("compute_max", "count", "late_max", "late_sum", "overruns", "sent", "solve_max")
+
+    def __init__(self) -> None:
+        self.count = self.sent = self.overruns = 0
+        self.late_sum = self.late_max = self.compute_max = self.solve_max = 0.0
+
+
+class ControlLoop:
+    """The control task (see the module docstring).
+
+    Parameters
+    ----------
+    ticker : DeadlineScheduler or LockstepTicker
+        Where ticks come from.
+    core : ControlCore
+        The pure tick.
+    output : Output
+        Where commands go.
+    actuators : ActuatorMap
+        For the record's normalised controls of a FAILSAFE command.
+    estimator : StateEstimator
+        The freshest state.
+    recorder : Recorder
+        The tick log.
+    notifier : Notifier
+        sd_notify (READY, STATUS, WATCHDOG).
+    link_up : callable
+        ``link_up(now_s)``.
+    send_statustext : callable
+        ``send_statustext(severity, text)``.
+    clock : callable
+        Monotonic clock, s.
+    period_s : float
+        Tick period, s (on time: compute shorter than it).
+    """
+
+    def __init__(
+        self,
+        *,
+        ticker: DeadlineScheduler | LockstepTicker,
+        core: ControlCore,
+        output: Output,
+        actuators: ActuatorMap,
+        estimator: StateEstimator,
+        recorder: Recorder,
+        notifier: Notifier,
+        link_up: Callable[[float], bool],
+        send_statustext: Callable[[int, str], None],
+        clock: Callable[[], float],
+        period_s: float,
+    ) -> None:
+        self.ticker = ticker
+        self.core = core
+        self.supervisor = core.supervisor
+        self.output = output
+        self.actuators = actuators
+        self.estimator = estimator
+        self.recorder = recorder
+        self.notifier = notifier
+        self.link_up = link_up
+        self._statustext = send_statustext
+        self.clock = clock
+        self.period_s = period_s
+        self._events = EventLimiter(min_interval_s=1.0, burst=5)
+        self._state_vec = np.zeros(12)
+        self.streaming_since_s = math.nan
+        """Since when setpoints have been sent without a gap (monotonic s; NaN: not)."""
+        self.last_tick_s = -math.inf
+        self._last_wd_s = -math.inf
+        self._ready_sent = False
+        self.tick_errors = 0
+        self.setpoints_sent = 0
+        self.setpoint_refusals = 0
+        self.window = _Window()
+        self.transitions: list[Transition] = []
+
+    async def run(self) -> None:
+        """Tick forever; a tick that raises is logged (rate-limited) and counted."""
+        ticker = self.ticker
+        while True:
+            timing = await ticker.wait()
+            try:
+                self._tick(timing)
+            except Exception:  # the loop never dies of a tick
+                self.tick_errors += 1
+                if self.tick_errors <= 10 or self.tick_errors % 1000 == 0:
+                    logger.exception("tick %d failed (%d so far)", timing.index, self.tick_errors)
+
+    def _tick(self, timing: TickTiming) -> None:
+        now = timing.start_s
+        self.last_tick_s = now
+        state = self.estimator.latest
+        age = None if state is None else now - state.t_rx_s
+        if state is not None:
+            state_vector(state, self._state_vec)
+        row = self.recorder.next_row()
+        result = self.core.tick(
+            now,
+            state=None if state is None else self._state_vec,
+            state_age_s=age,
+            link_up=self.link_up(now),
+            row=row,
+        )
+        if result.transition is not None:
+            self._on_transition(result.transition)
+        elif self._events.due(now):
+            self._announce(result.mode, self.supervisor.reason, now)
+        sent = False
+        if result.command is not None:
+            sent = self.output.send(result.command, now)
+        elif result.failsafe:
+            command, sent = self.output.failsafe(now)
+            if command is not None:
+                row["actuators"] = self.actuators.controls(command)
+        t_done = self.clock()
+        if sent:
+            self.setpoints_sent += 1
+            if math.isnan(self.streaming_since_s):
+                self.streaming_since_s = now
+        else:
+            self.streaming_since_s = math.nan
+        compute = t_done - now
+        row["tick"] = timing.index
+        row["sent"] = sent
+        row["missed"] = min(timing.missed, 65535)
+        row["lateness_s"] = timing.lateness_s
+        row["compute_s"] = compute
+        row["latency_s"] = t_done - state.t_rx_s if (sent and state is not None) else math.nan
+        self.output.fill_status(row, now)
+        self.recorder.commit()
+        self._account(timing, compute, sent, float(row["solve_time_s"]))
+
+    def _account(self, timing: TickTiming, compute: float, sent: bool, solve_s: float) -> None:
+        """Statistics of the status period and the watchdog (only for an on-time tick)."""
+        w = self.window
+        w.count += 1
+        w.sent += sent
+        w.late_sum += timing.lateness_s
+        w.late_max = max(w.late_max, timing.lateness_s)
+        w.compute_max = max(w.compute_max, compute)
+        if solve_s == solve_s:
+            w.solve_max = max(w.solve_max, solve_s)
+        on_time = timing.missed == 0 and compute < self.period_s
+        if not on_time:
+            w.overruns += 1
+        n = self.notifier
+        now = timing.start_s
+        if (
+            on_time
+            and n.watchdog_interval_s > 0
+            and now - self._last_wd_s >= 0.5 * n.watchdog_interval_s
+        ):
+            n.watchdog()
+            self._last_wd_s = now
+
+    def _announce(self, mode: Mode, reason: str, now_s: float, old: Mode | None = None) -> None:
+        """One log line and one STATUSTEXT, as the limiter allows (a burst, then one a second);
+        what a flood hid is counted in the next one (and a last one follows once it ends)."""
+        if not self._events.allow(now_s):
+            return
+        extra = self._events.suffix()
+        level = logging.WARNING if mode in (Mode.HOLD, Mode.FAILSAFE) else logging.INFO
+        came = f"{old.name} -> " if old is not None else "now "
+        logger.log(level, "supervisor %s%s: %s%s", came, mode.name, reason, extra)
+        text = f"ihmpcd {mode.name}: {reason}"
+        self._statustext(_SEVERITY[mode], text[: 50 - len(extra)] + extra)
+
+    def _on_transition(self, tr: Transition) -> None:
+        self.transitions.append(tr)
+        self._announce(tr.new, tr.reason, tr.t_s, tr.old)
+        if tr.new is Mode.ACTIVE and not self._ready_sent:
+            self._ready_sent = True
+            self.notifier.ready("link and state up: ACTIVE")
+        self.output.on_mode(tr.new, tr.t_s)
+        self.notifier.status(f"{tr.new.name}: {tr.reason}")
+
+    def on_position_target(
+        self, position_ned_m: tuple[float, float, float], yaw_rad: float | None, frame: int,
+        type_mask: int,
+    ) -> None:  # fmt: skip
+        """A SET_POSITION_TARGET_LOCAL_NED addressed to us: to the core, refusals and new
+        set-points logged and announced."""
+        core = self.core
+        before = core.setpoint
+        why = core.request_setpoint(
+            position_ned_m,
+            math.nan if yaw_rad is None else yaw_rad,  # YAW_IGNORE is in type_mask
+            frame=frame,
+            type_mask=type_mask,
+        )
+        if why is not None:
+            self.setpoint_refusals += 1
+            logger.warning("set-point refused: %s", why)
+            self._statustext(4, f"ihmpcd: setpoint refused: {why}")
+        elif core.setpoint != before:
+            pos = core.setpoint.position_ned_m
+            logger.info("new set-point %s yaw %.3f rad", pos, core.setpoint.yaw_rad)
+            self._statustext(6, f"ihmpcd: setpoint {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f}")
+
+    def window_line(self, period_s: float) -> str:
+        """The status period's figures (set-point rate, ticks, lateness, compute, solve)."""
+        w = self.window
+        mean_late = w.late_sum / w.count if w.count else math.nan
+        return (
+            f"setpoints {w.sent / period_s:.1f}/s ticks {w.count}"
+            f" late mean {mean_late * 1e3:.2f} max {w.late_max * 1e3:.2f} ms"
+            f" compute max {w.compute_max * 1e3:.2f} ms solve max {w.solve_max * 1e3:.2f} ms"
+            f" overruns {w.overruns}"
+        )
+
+    def new_window(self) -> None:
+        """Start a new status period."""
+        self.window = _Window()
