@@ -55,7 +55,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .flightlog import find_one, iter_tlog
+from .replay_can import CanComparison, can_log_of, compare_commands, flap_quantum_rad, json_fields
+from .replay_ticks import RecordedTicks, ReplayError, default_config, recorded_ticks
 
 logger = logging.getLogger(__name__)
 
@@ -68,6 +69,9 @@ __all__ = [
     "RecordedTicks",
     "ReplayError",
     "ReplayReport",
+    "can_log_of",
+    "default_config",
+    "flap_quantum_rad",
     "format_report",
     "recorded_ticks",
     "replay",
@@ -83,233 +87,7 @@ DEFAULT_CAN_TOLERANCE = 1.0
 """Default largest deviation of a replayed CAN command, in quanta: one RawCommand count for a
 fan, one float16 step at the flap limit for a flap (:func:`flap_quantum_rad`)."""
 
-FLAP_NAMES = tuple(f"flap {i}{ab}" for i in (1, 2, 3) for ab in "ab")
 INPUT_NAMES = tuple(f"T_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3))
-MSG_SET_POSITION_TARGET_LOCAL_NED = 84
-MSG_SET_ACTUATOR_CONTROL_TARGET = 139
-
-
-class ReplayError(ValueError):
-    """The log cannot be replayed (no ticks, unknown kind of file)."""
-
-
-@dataclass(frozen=True)
-class RecordedTicks:
-    """The ticks of a log, ready to replay through :class:`daemon.core.ControlCore`.
-
-    Attributes
-    ----------
-    source : str
-        The file they come from.
-    t_s : ndarray (n,)
-        Tick start, the daemon's monotonic clock, s.
-    state : ndarray (n, 12)
-        The freshest absolute state at each tick (``daemon.state.state_vector`` layout; NaN
-        rows: none yet).
-    state_age_s : ndarray (n,)
-        Its age, s (NaN: none).
-    link_up : ndarray (n,) of bool
-        The autopilot link was up.
-    requests : dict
-        Tick index → set-points to apply before that tick: a ``daemon.core.Setpoint`` the
-        daemon had accepted (tick log), or the fields of a SET_POSITION_TARGET_LOCAL_NED that
-        the core validates as the daemon did (.tlog).
-    u : ndarray (n, 9)
-        Recorded input, N (NaN without output).
-    sent : ndarray (n,) of bool
-        A command was sent this tick (FAILSAFE sequences included).
-    synthetic : ndarray (n,) of bool
-        A tick the .tlog does not show, put on the tick grid in a silence (not compared).
-    via_tlog : bool
-        Reconstructed from a .tlog (inputs went through float32 controls).
-    """
-
-    source: str
-    t_s: FloatArray
-    state: FloatArray
-    state_age_s: FloatArray
-    link_up: npt.NDArray[np.bool_]
-    requests: dict[int, list[Any]]
-    u: FloatArray
-    sent: npt.NDArray[np.bool_]
-    synthetic: npt.NDArray[np.bool_]
-    via_tlog: bool = False
-
-    def __len__(self) -> int:
-        return len(self.t_s)
-
-
-def _from_tick_log(path: Path) -> RecordedTicks:
-    from daemon.core import Setpoint
-    from daemon.recorder import read_tick_log
-    from daemon.supervisor import Mode
-
-    log = read_tick_log(path)
-    r = log.records
-    if log.ignored_bytes:
-        logger.warning("%s: %d bytes after the last valid record ignored", path, log.ignored_bytes)
-    reference = r["reference"].astype(np.float64)
-    requests: dict[int, list[Any]] = {}
-    previous = None
-    for k in range(len(r)):
-        key = (*reference[k, :3], reference[k, 8])
-        if key != previous:
-            pos = (float(key[0]), float(key[1]), float(key[2]))
-            requests[k] = [Setpoint(pos, math.remainder(float(key[3]), 2 * math.pi))]
-            previous = key
-    return RecordedTicks(
-        str(path),
-        r["t_s"].astype(np.float64),
-        r["state"].astype(np.float64),
-        r["state_age_s"].astype(np.float64),
-        # Only WAIT_LINK follows from a link down (ACTIVE and HOLD do not look at it).
-        r["mode"] != Mode.WAIT_LINK,
-        requests,
-        r["u"].astype(np.float64),
-        r["sent"] == 1,
-        np.zeros(len(r), dtype=bool),
-    )
-
-
-def _from_tlog(path: Path, config: Path) -> RecordedTicks:
-    from daemon.config import load_config
-    from daemon.state import StateEstimator, state_vector
-    from mpc.models.actuator_controls import decode_controls
-    from mpc.models.flying_platform import FlyingPlatform, FlyingPlatformParams
-
-    cfg = load_config(config)
-    model = FlyingPlatform(FlyingPlatformParams.from_toml(config))
-    p = model.params
-    autopilot = (cfg.mavlink.autopilot_system_id, cfg.mavlink.autopilot_component_id)
-    ours = (cfg.mavlink.autopilot_system_id, cfg.mavlink.component_id)
-    estimator = StateEstimator(cfg.mavlink.state_source)
-    # Per output tick: (time_usec s, unix s, state or None, pending requests, last heartbeat
-    # unix s, u).
-    raw: list[tuple[float, float, Any, list[Any], float, FloatArray]] = []
-    pending: list[Any] = []
-    heartbeat_unix_s = -math.inf
-    group0: tuple[float, float, FloatArray, Any, float] | None = None
-    for frame in iter_tlog(path):
-        m = frame.msg
-        src = (m.get_srcSystem(), m.get_srcComponent())
-        mid = m.get_msgId()
-        if src == autopilot:
-            estimator.update(m, frame.t_unix_s)
-            if mid == 0 and m.type != 18:  # HEARTBEAT, not a companion's
-                heartbeat_unix_s = frame.t_unix_s
-        elif mid == MSG_SET_POSITION_TARGET_LOCAL_NED and (
-            (m.target_system, m.target_component) == ours
-        ):
-            pending.append(
-                ((float(m.x), float(m.y), float(m.z)), float(m.yaw), int(m.coordinate_frame),
-                 int(m.type_mask))
-            )  # fmt: skip
-        elif mid == MSG_SET_ACTUATOR_CONTROL_TARGET and src == ours:
-            controls = np.asarray(m.controls, dtype=np.float64)
-            if m.group_mlx == 0:
-                group0 = (
-                    m.time_usec * 1e-6, frame.t_unix_s, controls, estimator.latest,
-                    heartbeat_unix_s,
-                )  # fmt: skip
-            elif m.group_mlx == 1 and group0 is not None:
-                fan, flap = decode_controls(
-                    group0[2], controls, max_thrust_n=p.max_fan_thrust_n,
-                    max_flap_rad=p.flap_limit_rad,
-                )  # fmt: skip
-                u = model.actuators_to_thrust(fan, flap)
-                raw.append((group0[0], group0[1], group0[3], pending, group0[4], u))
-                pending = []
-                group0 = None
-    if not raw:
-        raise ReplayError(f"{path}: no SET_ACTUATOR_CONTROL_TARGET from the daemon")
-    # Unix time − monotonic time: the setpoint frames are stamped when written, just after
-    # their tick started, so the smallest difference is the closest to the true offset.
-    offset = float(np.min(np.array([r[1] for r in raw]) - np.array([r[0] for r in raw])))
-    # The ticks the daemon sent, one silent tick before the first (the supervisor needs one
-    # step to WAIT_STATE before the one to ACTIVE), and silent ones on the tick grid wherever
-    # the last state had gone stale (FAILSAFE, a dropout), so that the supervisor sees the
-    # silences it saw. With a fresh state the daemon sends (a tick the .tlog would show), so no
-    # silent tick is put where the state is fresh; the controller's solves in FAILSAFE are not
-    # reconstructed (a tick log has them).
-    period = cfg.loop.period_s or 0.01
-    stale = cfg.supervisor.state_stale_s
-    times: list[float] = [raw[0][0] - period]
-    rows: list[int] = [-1]
-    for k, r in enumerate(raw):
-        if k:
-            before = raw[k - 1]
-            for j in range(1, round((r[0] - before[0]) / period)):
-                t = before[0] + j * period
-                st = before[2]
-                if st is None or t + offset - st.t_rx_s > stale:
-                    times.append(t)
-                    rows.append(-1 - (k - 1))  # silent: the state known after output k − 1
-        times.append(r[0])
-        rows.append(k)
-    n = len(times)
-    state = np.full((n, 12), np.nan)
-    age = np.full(n, np.nan)
-    link = np.zeros(n, dtype=bool)
-    u_rec = np.full((n, 9), np.nan)
-    sent = np.zeros(n, dtype=bool)
-    requests: dict[int, list[Any]] = {}
-    for i, (t, row) in enumerate(zip(times, rows, strict=True)):
-        src_row = raw[row if row >= 0 else -1 - row]
-        st, hb = src_row[2], src_row[4]
-        if i == 0:
-            st = None  # before the first output: link up, no state yet
-        if st is not None:
-            state_vector(st, state[i])
-            age[i] = t + offset - st.t_rx_s
-        link[i] = t + offset - hb <= cfg.supervisor.link_timeout_s
-        if row >= 0:
-            u_rec[i] = src_row[5]
-            sent[i] = True
-            if src_row[3]:
-                requests[i] = list(src_row[3])
-    synthetic = np.array(rows) < 0
-    return RecordedTicks(
-        str(path), np.array(times), state, age, link, requests, u_rec, sent, synthetic,
-        via_tlog=True,
-    )  # fmt: skip
-
-
-def _resolve(log: Path) -> tuple[Path, str]:
-    """The file to replay and its kind ("ihtl" or "tlog")."""
-    if log.is_dir():
-        found = find_one(log, "*.ihtl")
-        if found is not None:
-            return found, "ihtl"
-        found = find_one(log, "*.tlog")
-        if found is not None:
-            return found, "tlog"
-        raise ReplayError(f"{log}: no tick log (*.ihtl) and no .tlog")
-    if not log.exists():
-        raise FileNotFoundError(f"{log}: no such file")
-    with log.open("rb") as fh:
-        magic = fh.read(8)
-    if magic == b"IHMPCTL1":
-        return log, "ihtl"
-    if log.suffix == ".tlog":
-        return log, "tlog"
-    raise ReplayError(f"{log}: neither a tick log nor a .tlog")
-
-
-def default_config(log: Path) -> Path:
-    """``ihmpcd.toml`` next to the log if there is one, else the project's vehicle config."""
-    from mpc.models.flying_platform import DEFAULT_CONFIG
-
-    folder = log if log.is_dir() else log.parent
-    candidate = folder / "ihmpcd.toml"
-    return candidate if candidate.exists() else Path(DEFAULT_CONFIG)
-
-
-def recorded_ticks(log: Path, config: Path | None = None) -> RecordedTicks:
-    """The ticks of a log folder, tick log or .tlog (see the module docstring)."""
-    path, kind = _resolve(log)
-    if kind == "ihtl":
-        return _from_tick_log(path)
-    return _from_tlog(path, config or default_config(log))
 
 
 @dataclass(frozen=True)
@@ -374,193 +152,10 @@ class ReplayReport:
 
     def to_json(self) -> dict[str, Any]:
         """As a JSON object (plus ``ok``; ``can`` null without a candump log)."""
-        out = _json_fields(self.__dict__)
+        out = json_fields(self.__dict__)
         out["can"] = None if self.can is None else self.can.to_json()
         out["ok"] = self.ok
         return out
-
-
-def _json_fields(fields: dict[str, Any]) -> dict[str, Any]:
-    return {
-        k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-        for k, v in fields.items()
-        if k != "can"
-    }
-
-
-def flap_quantum_rad(limit_rad: float) -> float:
-    """Spacing of float16 values just below ``limit_rad`` (the coarsest a flap sees), rad."""
-    return float(2.0 ** (math.floor(math.log2(limit_rad)) - 10))
-
-
-@dataclass(frozen=True)
-class CanComparison:
-    """Replayed DroneCAN commands against the ones decoded from a candump log.
-
-    Attributes
-    ----------
-    source : str
-        The candump log compared against.
-    compared : int
-        Ticks compared.
-    tolerance_quanta : float
-        Largest allowed deviation, quanta.
-    fan_quantum_n : float
-        Thrust of one RawCommand count, N (``max_fan_thrust_n`` / 8191).
-    flap_quantum_rad : float
-        One float16 step at the flap limit, rad.
-    max_fan_counts : int
-        Largest ``|replayed − recorded|`` RawCommand value, counts.
-    max_flap_rad : float
-        Largest ``|replayed − recorded|`` flap angle, rad (inf where the log lacks one).
-    worst_fan_index, worst_flap_index : int
-        Tick (record index of the replayed log) of each, -1 if none.
-    worst_fan, worst_flap : str
-        Which fan (``fan 2``) and flap (``flap 1b``).
-    worst_fan_values : tuple of int
-        Replayed and recorded RawCommand there, counts.
-    worst_flap_values : tuple of float
-        Replayed and recorded angle there, rad.
-    exceeded : int
-        Ticks beyond the tolerance.
-    first_exceeded_index : int
-        The first of them, -1 if none.
-    length_difference : int
-        Commands in the log minus commands expected (the stop commands at the end: +3).
-    """
-
-    source: str
-    compared: int
-    tolerance_quanta: float
-    fan_quantum_n: float
-    flap_quantum_rad: float
-    max_fan_counts: int
-    max_flap_rad: float
-    worst_fan_index: int
-    worst_fan: str
-    worst_fan_values: tuple[int, int]
-    worst_flap_index: int
-    worst_flap: str
-    worst_flap_values: tuple[float, float]
-    exceeded: int
-    first_exceeded_index: int
-    length_difference: int
-
-    @property
-    def ok(self) -> bool:
-        """Something was compared and nothing exceeds the tolerance."""
-        return (
-            self.compared > 0
-            and self.max_fan_counts <= self.tolerance_quanta
-            and self.max_flap_rad <= self.tolerance_quanta * self.flap_quantum_rad * (1 + 1e-9)
-        )
-
-    def to_json(self) -> dict[str, Any]:
-        """As a JSON object (plus ``ok``)."""
-        out = _json_fields(dict(self.__dict__))
-        out["worst_fan_values"] = list(self.worst_fan_values)
-        out["worst_flap_values"] = [
-            None if not math.isfinite(v) else v for v in self.worst_flap_values
-        ]
-        out["ok"] = self.ok
-        return out
-
-
-def can_log_of(log: Path) -> Path | None:
-    """The candump log of a log folder (``ihmpcd-*.log``) or next to a ``.ihtl`` (same stem)."""
-    if log.is_dir():
-        return find_one(log, "ihmpcd-*.log")
-    sibling = log.with_suffix(".log")
-    return sibling if log.suffix == ".ihtl" and sibling.exists() else None
-
-
-def _expected_can(
-    controls: FloatArray, max_flap_rad: float
-) -> tuple[npt.NDArray[np.int64], FloatArray]:
-    """RawCommand values (n, 3) and flap angles (n, 6) the CAN node makes of the controls."""
-    from daemon.can.node import fan_raw_command, flap_position
-
-    n = len(controls)
-    fans = np.zeros((n, 3), dtype=np.int64)
-    flaps = np.full((n, 6), np.nan)
-    for k in range(n):
-        c = controls[k]
-        if not np.isfinite(c).all():
-            continue
-        fans[k] = [fan_raw_command(float(c[i])) for i in range(3)]
-        flaps[k] = [flap_position(float(c[8 + j]) * max_flap_rad, max_flap_rad) for j in range(6)]
-    return fans, flaps
-
-
-def _compare_can(
-    *,
-    controls: FloatArray,
-    mine: npt.NDArray[np.int64],
-    can_log: Path,
-    theirs: npt.NDArray[np.int64],
-    config: Path,
-    max_fan_thrust_n: float,
-    max_flap_rad: float,
-    tolerance_quanta: float,
-) -> CanComparison:
-    """Compare the replayed commands of records ``mine`` with rows ``theirs`` of ``can_log``.
-
-    ``mine[i]`` (a record index of the replayed log) is paired with row ``theirs[i]`` of the
-    decoded commands; rows the log does not have are not compared.
-    """
-    from daemon.can.log import read_commands
-    from daemon.config import load_config
-
-    cc = load_config(config).can
-    cmds = read_commands(
-        can_log, node_id=cc.node_id, esc_indices=cc.esc_indices, actuator_ids=cc.actuator_ids
-    )
-    have = theirs < len(cmds)
-    mine, theirs = mine[have], theirs[have]
-    fans, flaps = _expected_can(controls[mine], max_flap_rad)
-    rec_fans = cmds.fan_raw[theirs]
-    rec_flaps = cmds.flap_rad[theirs]
-    fan_dev = np.abs(fans - rec_fans)
-    flap_dev = np.abs(flaps - rec_flaps)
-    flap_dev[~np.isfinite(flap_dev)] = math.inf  # a flap missing from the log
-    fq = flap_quantum_rad(max_flap_rad)
-    over = (fan_dev.max(axis=1, initial=0) > tolerance_quanta) | (
-        flap_dev.max(axis=1, initial=0.0) > tolerance_quanta * fq * (1 + 1e-9)
-    )
-    n = len(mine)
-    if n:
-        kf, jf = np.unravel_index(int(np.argmax(fan_dev)), fan_dev.shape)
-        kl, jl = np.unravel_index(int(np.argmax(flap_dev)), flap_dev.shape)
-        fan_part = (
-            int(fan_dev[kf, jf]), int(mine[kf]), f"fan {jf + 1}",
-            (int(fans[kf, jf]), int(rec_fans[kf, jf])),
-        )  # fmt: skip
-        flap_part = (
-            float(flap_dev[kl, jl]), int(mine[kl]), FLAP_NAMES[jl],
-            (float(flaps[kl, jl]), float(rec_flaps[kl, jl])),
-        )  # fmt: skip
-    else:
-        fan_part = (0, -1, "", (0, 0))
-        flap_part = (0.0, -1, "", (math.nan, math.nan))
-    first = np.flatnonzero(over)
-    return CanComparison(
-        source=str(can_log),
-        compared=n,
-        tolerance_quanta=float(tolerance_quanta),
-        fan_quantum_n=max_fan_thrust_n / 8191,
-        flap_quantum_rad=fq,
-        max_fan_counts=fan_part[0],
-        max_flap_rad=flap_part[0],
-        worst_fan_index=fan_part[1],
-        worst_fan=fan_part[2],
-        worst_fan_values=fan_part[3],
-        worst_flap_index=flap_part[1],
-        worst_flap=flap_part[2],
-        worst_flap_values=flap_part[3],
-        exceeded=int(first.size),
-        first_exceeded_index=int(mine[first[0]]) if first.size else -1,
-        length_difference=len(cmds) - (int(theirs.max()) + 1 if n else 0),
-    )
 
 
 def _output_ticks(ticks: RecordedTicks) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
@@ -697,7 +292,7 @@ def replay(
     def compare_can(
         mine: npt.NDArray[np.int64], can_log: Path, theirs: npt.NDArray[np.int64], cfg_: Path
     ) -> CanComparison:
-        return _compare_can(
+        return compare_commands(
             controls=controls, mine=mine, can_log=can_log, theirs=theirs, config=cfg_,
             max_fan_thrust_n=float(p.max_fan_thrust_n), max_flap_rad=float(p.flap_limit_rad),
             tolerance_quanta=can_tolerance,
