@@ -26,6 +26,9 @@ The tick fills a row of a preallocated ring (no allocation); the event loop hand
 filled rows and the .tlog bytes to a writer thread every ``flush_period_s``; the thread
 computes the CRCs, writes and fsyncs. The thread puts itself back to SCHED_OTHER so a
 SCHED_FIFO daemon's file I/O never competes with the tick.
+
+Length: the record definition, the writer thread and the crash-safe reader belong to one file
+format and change together.
 """
 
 from __future__ import annotations

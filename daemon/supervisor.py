@@ -32,6 +32,9 @@ observations and returns the transition it made, if any (one per call). Two smal
 helpers go with it: :class:`Plausibility` checks a deviation against the box, and
 :class:`EventLimiter` rate-limits the STATUSTEXT and log line of each transition, so that a
 flood of bad input does not flood the uplink or the log.
+
+Length: the machine, its plausibility box and the event limiter are the supervisor's three
+parts, kept together because the tests drive them together tick by tick.
 """
 
 from __future__ import annotations

@@ -24,6 +24,8 @@ tick used. Ticks without a setpoint are interpolated. With the DroneCAN output t
 SET_ACTUATOR_CONTROL_TARGET: :func:`tick_sim_times_can` joins them through the candump log
 instead (the k-th RawCommand sent is the k-th record with ``sent = 1``, its Unix time stamp
 follows the ODOMETRY the tick used in the .tlog).
+
+Length: the readers of the four log kinds of one flight, which every command here shares.
 """
 
 from __future__ import annotations

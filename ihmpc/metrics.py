@@ -13,6 +13,8 @@ Two sources, two clocks:
   whose state's sim time (through the .tlog, :func:`ihmpc.flightlog.tick_sim_times`) lies in
   the OFFBOARD part of the truth log; without a .tlog or truth log, the ticks from the first
   to the last ACTIVE one.
+
+Length: one definition per figure of the summary (docs/flights.md), each with its docstring.
 """
 
 from __future__ import annotations

@@ -11,6 +11,10 @@ Two checks of each constraint row ``f_r(t) = τ(t)ᵀ c_r = P_r(t) e^{-λt}``:
 * :func:`exact_extrema` / :func:`worst_violations` — the exact supremum and infimum through the
   stationary points, the real roots of ``P' − λP`` (degree ``s-1``); used to locate the worst
   violation instant in Algorithm 1 and to cross-check the Bézier verdict.
+
+Length: the Bézier bounds (17)–(20), the tail bound, the exact stationary points and the
+derivative test are one certificate sharing one precomputed kernel; the proofs are in the
+docstrings (docs/algorithm.md §3).
 """
 
 from __future__ import annotations

@@ -24,6 +24,9 @@ actuator.Status            1011   ``uint8 actuator_id, float16 position, float16
 Every message is a frozen dataclass with ``encode() -> bytes`` and ``decode(bytes)``; the
 encoders saturate integers to their range (DSDL's ``saturated`` cast mode) and refuse
 non-finite floats, so nothing undefined can be put on the bus.
+
+Length: one dataclass per DSDL message with its bit layout; splitting them would scatter one
+specification.
 """
 
 from __future__ import annotations
