@@ -90,15 +90,19 @@ async def _amain(cfg: DaemonConfig, controller: Any) -> None:
 def load_controller(cfg: DaemonConfig) -> Any:
     """Build ``mpc.Controller`` from the config's ``[vehicle]`` and ``[controller]``.
 
+    The tables were read with the rest of the file (:func:`daemon.config.load_config`);
+    :mod:`configs.vehicle` validates them into the model's and the controller's dataclasses.
+
     Raises
     ------
     ConfigError
         With the controller's own ``file: table.key: what is wrong`` message.
     """
-    import mpc
+    from configs.vehicle import build_controller, parse_vehicle
 
+    document = {"vehicle": cfg.vehicle, "controller": cfg.controller}
     try:
-        return mpc.Controller.from_config(cfg.path)
+        return build_controller(*parse_vehicle(document, source=cfg.path))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -92,6 +92,7 @@ class ActuatorMap:
         self.nonfinite_inputs = 0
         self.clamped_controls = 0
         self._controls: FloatArray = np.zeros(16)
+        self._encoded: ActuatorCommand | None = None
 
     @classmethod
     def for_model(cls, model: Any) -> ActuatorMap:
@@ -128,23 +129,33 @@ class ActuatorMap:
         except Exception:  # a mapping bug must not kill the loop nor send garbage
             logger.exception("actuator map failed; sending the trim")
             return u, self.trim_command
-        for value, trim, limit_lo, limit_hi in (
-            (fan, self._trim_fan, 0.0, self.max_thrust_n),
-            (flap, self._trim_flap, -self.max_flap_rad, self.max_flap_rad),
-        ):
-            bad = ~np.isfinite(value)
-            if bad.any():
-                value[bad] = trim[bad]
-                self.clamped_controls += int(bad.sum())
-            over = (value < limit_lo) | (value > limit_hi)
-            if over.any():
-                self.clamped_controls += int(over.sum())
-                np.clip(value, limit_lo, limit_hi, out=value)
+        within = (
+            fan.min() >= 0.0
+            and fan.max() <= self.max_thrust_n
+            and np.abs(flap).max() <= self.max_flap_rad
+        )  # False for NaN too: the clamp below then runs
+        if not within:
+            for value, trim, limit_lo, limit_hi in (
+                (fan, self._trim_fan, 0.0, self.max_thrust_n),
+                (flap, self._trim_flap, -self.max_flap_rad, self.max_flap_rad),
+            ):
+                bad = ~np.isfinite(value)
+                if bad.any():
+                    value[bad] = trim[bad]
+                    self.clamped_controls += int(bad.sum())
+                over = (value < limit_lo) | (value > limit_hi)
+                if over.any():
+                    self.clamped_controls += int(over.sum())
+                    np.clip(value, limit_lo, limit_hi, out=value)
         return u, ActuatorCommand(fan, flap)
 
     def controls(self, command: ActuatorCommand) -> FloatArray:
         """The 16 normalised SET_ACTUATOR_CONTROL_TARGET controls of ``command`` (groups 0
-        and 1; a view of an internal buffer: copy it to keep it past the next call)."""
+        and 1; a view of an internal buffer: copy it to keep it past the next call). The
+        record and the MAVLink output ask for the same command: encoded once."""
+        if command is self._encoded:
+            return self._controls
+        self._encoded = command
         g0, g1 = self._encode(
             command.fan_thrust_n,
             command.flap_rad,

@@ -31,15 +31,17 @@ __all__ = ["main"]
 
 
 def _bench(args: argparse.Namespace) -> int:
-    import tomllib
-
+    from configs.files import ConfigError, read_toml
     from mpc import ControllerConfig
 
     from .bench import qp_backend_times, run_mpc_bench
 
-    with Path(args.config).open("rb") as fh:
-        table = tomllib.load(fh).get("controller", {})
-    config = ControllerConfig.from_table(table, source=str(args.config))
+    try:
+        table = read_toml(args.config).get("controller", {})
+        config = ControllerConfig.from_table(table, source=str(args.config))
+    except ConfigError as exc:
+        print(f"ihmpc bench: {exc}", file=sys.stderr)
+        return 2
     overrides = {
         k: v
         for k, v in (("backend", args.backend), ("max_iterations", args.max_iterations))
@@ -217,9 +219,11 @@ def _plot(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ihmpc`` console script."""
-    from mpc.models.flying_platform import DEFAULT_CONFIG
+    from configs.files import vehicle_config_path
 
     from .replay import DEFAULT_CAN_TOLERANCE, DEFAULT_TOLERANCE_N
+
+    default_config = str(vehicle_config_path())  # the shipped file, wherever installed
 
     parser = argparse.ArgumentParser(prog="ihmpc", description=__doc__)
     parser.add_argument("--log-level", default="WARNING")
@@ -228,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     bench_sub = bench.add_subparsers(dest="target", required=True)
     mpc_bench = bench_sub.add_parser("mpc", help="the controller in a nominal linear simulation")
     mpc_bench.add_argument("--json", action="store_true", help="print one JSON object")
-    mpc_bench.add_argument("--config", default=str(DEFAULT_CONFIG), help="vehicle TOML")
+    mpc_bench.add_argument("--config", default=default_config, help="vehicle TOML")
     mpc_bench.add_argument("--backend", choices=("daqp", "piqp"), default=None)
     mpc_bench.add_argument("--max-iterations", type=int, default=None)
     mpc_bench.add_argument("--hover-ticks", type=int, default=2000)
@@ -238,8 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     mpc_bench.set_defaults(func=_bench)
 
-    from sitl.scenario_file import ScenarioError, resolve_scenario
-    from sitl.scenarios import SCENARIOS
+    from sitl.scenario_file import ScenarioError, resolve_scenario, scenario_choices
 
     def scenario_arg(spec: str) -> str:
         """A scenario name or a valid scenario file (checked now, for a usage error)."""
@@ -259,7 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="hover",
         type=scenario_arg,
         metavar="NAME|FILE.toml",
-        help=f"one of {', '.join(SCENARIOS)}, or a scenario file (docs/flights.md)",
+        help=f"one of {', '.join(scenario_choices())}, or a scenario file (docs/flights.md)",
     )
     fly.add_argument("--lockstep", action="store_true", help="lockstep clock (else real time)")
     fly.add_argument("--duration", type=float, default=None, help="s after OFFBOARD engages")
@@ -273,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     fly.add_argument("--json", default=None, metavar="FILE", help="summary as JSON ('-': stdout)")
     fly.add_argument("--plot", default=None, metavar="FILE.png", help="write the flight's plot")
     fly.add_argument("--seed", type=int, default=0, help="SITL noise seed")
-    fly.add_argument("--config", default=str(DEFAULT_CONFIG), help="vehicle and daemon TOML")
+    fly.add_argument("--config", default=default_config, help="vehicle and daemon TOML")
     fly.add_argument("--engage-timeout", type=float, default=10.0, help="sim s to OFFBOARD")
     fly.add_argument(
         "--tick-on-state",

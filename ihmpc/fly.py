@@ -19,6 +19,12 @@ reproduced by hand. Sequence:
 
 Both children run in their own sessions, so a Ctrl-C reaches only ``ihmpc``, which then stops
 them in order (SIGTERM, then SIGKILL after a grace period). Nothing outlives the flight.
+They run in the private temporary folder, with the folder this package was imported from
+(:data:`ROOT`: a checkout, or site-packages of an installed wheel) first on ``PYTHONPATH``, and
+take every file as an absolute path: ``ihmpc fly`` works from any folder.
+
+Length: the two processes' lifecycle (start, engage, progress, stop, exit statuses) is one
+sequence; split, its error paths would be harder to follow.
 """
 
 from __future__ import annotations
@@ -35,12 +41,13 @@ import sys
 import tempfile
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import IO, Any
+
+from configs.files import ConfigError, read_toml, vehicle_config_path
 
 logger = logging.getLogger(__name__)
 
@@ -55,6 +62,8 @@ __all__ = [
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
+"""The folder that holds the ``ihmpc`` package (a checkout, or site-packages): the children
+import from it first, as this process does, wherever ``ihmpc fly`` runs."""
 DAEMON_CONFIG_NAME = "ihmpcd.toml"
 OUTPUTS = ("mavlink", "can")
 LINK_TIMEOUT_S = 20.0  # wall time for the SITL to create its pty, s
@@ -83,7 +92,8 @@ class FlightSpec:
     seed : int
         SITL noise seed.
     config : Path
-        Vehicle and daemon TOML (``[vehicle]``, ``[controller]``, the daemon's tables).
+        Vehicle and daemon TOML (``[vehicle]``, ``[controller]``, the daemon's tables);
+        default the shipped ``flying_platform.toml`` (:func:`configs.files.vehicle_config_path`).
     engage_timeout_s : float
         Sim time by which OFFBOARD must have engaged, s.
     sitl_args : tuple of str
@@ -102,7 +112,7 @@ class FlightSpec:
     lockstep: bool = True
     duration_s: float | None = None
     seed: int = 0
-    config: Path = ROOT / "configs" / "flying_platform.toml"
+    config: Path = field(default_factory=vehicle_config_path)
     engage_timeout_s: float = 10.0
     sitl_args: tuple[str, ...] = ()
     tick_on_state: bool | None = None
@@ -198,8 +208,7 @@ def derive_daemon_config(config: Path, out: Path) -> Path:
     The daemon then streams setpoints and asks the (emulated) PX4 for OFFBOARD; it does not
     arm (the SITL starts armed). Everything else is the file as given.
     """
-    with config.open("rb") as fh:
-        document = tomllib.load(fh)
+    document = read_toml(config)
     document.setdefault("offboard", {})["enable"] = True
     return write_toml(document, out)
 
@@ -289,10 +298,20 @@ def _tick_on_state(spec: FlightSpec) -> bool:
 
 
 def _sitl_scenario(scenario: str) -> str:
-    """``--scenario`` for the SITL, which runs in the repository: a file as an absolute path."""
+    """``--scenario`` for the SITL, which runs in another folder: a file as an absolute path,
+    a name (of a named scenario or a shipped scenario file) as it is."""
+    from sitl.scenario_file import is_scenario_file
     from sitl.scenarios import SCENARIOS
 
-    return scenario if scenario in SCENARIOS else str(Path(scenario).resolve())
+    if scenario in SCENARIOS or not is_scenario_file(scenario):
+        return scenario
+    return str(Path(scenario).resolve())
+
+
+def _child_env() -> dict[str, str]:
+    """The children's environment: unbuffered, importing from :data:`ROOT` first."""
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
 
 
 def fly(
@@ -333,11 +352,14 @@ def fly(
     duration = spec.duration_s if spec.duration_s is not None else scenario.duration_s
     if not duration > 0:
         raise FlightError("duration must be > 0 s")
-    log_dir = log_dir.resolve()  # both programs run in the repository, not in our directory
+    log_dir = log_dir.resolve()  # both programs run in a private folder, not in ours
     log_dir.mkdir(parents=True, exist_ok=True)
     for stale in (*log_dir.glob("*.ihtl"), *log_dir.glob("*.tlog"), *log_dir.glob("ihmpcd-*.log")):
         stale.unlink()  # one flight per folder: the readers take the only tick log
-    daemon_cfg = derive_daemon_config(spec.config, log_dir / DAEMON_CONFIG_NAME)
+    try:
+        daemon_cfg = derive_daemon_config(spec.config, log_dir / DAEMON_CONFIG_NAME)
+    except ConfigError as exc:
+        raise FlightError(str(exc)) from None
     link_dir = Path(tempfile.mkdtemp(prefix="ihmpc-fly-"))
     link = link_dir / "px4"
     can_link = link_dir / "can" if spec.output == "can" else None
@@ -376,7 +398,9 @@ def fly(
     }
     # Lockstep runs as fast as the daemon; allow a slow, loaded machine 10x real time.
     budget_s = 90.0 + 10.0 * (duration + spec.engage_timeout_s)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # The children run in the private link folder (so nothing in the caller's folder shadows
+    # a package), importing from ROOT (a checkout or the installed wheel) first.
+    env = _child_env()
     t0 = time.monotonic()
     sitl: subprocess.Popen[bytes] | None = None
     daemon: subprocess.Popen[bytes] | None = None
@@ -389,7 +413,7 @@ def fly(
             files += [sitl_out, daemon_out]
             logger.info("starting: %s", " ".join(sitl_cmd))
             sitl = subprocess.Popen(
-                sitl_cmd, cwd=ROOT, stdout=sitl_out, stderr=subprocess.STDOUT, env=env,
+                sitl_cmd, cwd=link_dir, stdout=sitl_out, stderr=subprocess.STDOUT, env=env,
                 start_new_session=True,
             )  # fmt: skip
             # Both ptys exist once their symlinks do (the SITL opens the pty first).
@@ -404,7 +428,7 @@ def fly(
                 time.sleep(0.02)
             logger.info("starting: %s", " ".join(daemon_cmd))
             daemon = subprocess.Popen(
-                daemon_cmd, cwd=ROOT, stdout=daemon_out, stderr=subprocess.STDOUT, env=env,
+                daemon_cmd, cwd=link_dir, stdout=daemon_out, stderr=subprocess.STDOUT, env=env,
                 start_new_session=True,
             )  # fmt: skip
             last_progress = 0.0

@@ -157,13 +157,10 @@ class Bounds:
     @classmethod
     def from_config(cls, config: str | Path | None = None) -> Bounds:
         """From a vehicle TOML (default: the project's)."""
-        from mpc.models.flying_platform import (
-            DEFAULT_CONFIG,
-            FlyingPlatform,
-            FlyingPlatformParams,
-        )
+        from configs.vehicle import load_vehicle_params
+        from mpc.models.flying_platform import FlyingPlatform
 
-        model = FlyingPlatform(FlyingPlatformParams.from_toml(config or DEFAULT_CONFIG))
+        model = FlyingPlatform(load_vehicle_params(config))
         C, lower, upper = model.input_constraints()
         n = model.n_states
         if not np.array_equal(C[:, n:], np.eye(C.shape[0])) or np.any(C[:, :n]):

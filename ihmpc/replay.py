@@ -264,14 +264,14 @@ def replay(
     ReplayError
         A log holds no tick to replay.
     """
+    from configs.vehicle import load_controller
     from daemon.config import load_config
     from daemon.core import ControlCore
     from daemon.supervisor import Plausibility, Supervisor
-    from mpc import Controller
 
     cfg = config or default_config(log)
     ticks = recorded_ticks(log, cfg)
-    controller = Controller.from_config(cfg)
+    controller = load_controller(cfg)
     actuators = _Actuators(controller.model)
     daemon_cfg = load_config(cfg)
     core = ControlCore(

@@ -105,13 +105,14 @@ def _from_tick_log(path: Path) -> RecordedTicks:
 
 
 def _from_tlog(path: Path, config: Path) -> RecordedTicks:
+    from configs.vehicle import load_vehicle_params
     from daemon.config import load_config
     from daemon.state import StateEstimator, state_vector
     from mpc.models.actuator_controls import decode_controls
-    from mpc.models.flying_platform import FlyingPlatform, FlyingPlatformParams
+    from mpc.models.flying_platform import FlyingPlatform
 
     cfg = load_config(config)
-    model = FlyingPlatform(FlyingPlatformParams.from_toml(config))
+    model = FlyingPlatform(load_vehicle_params(config))
     p = model.params
     autopilot = (cfg.mavlink.autopilot_system_id, cfg.mavlink.autopilot_component_id)
     ours = (cfg.mavlink.autopilot_system_id, cfg.mavlink.component_id)
@@ -230,11 +231,11 @@ def _resolve(log: Path) -> tuple[Path, str]:
 
 def default_config(log: Path) -> Path:
     """``ihmpcd.toml`` next to the log if there is one, else the project's vehicle config."""
-    from mpc.models.flying_platform import DEFAULT_CONFIG
+    from configs.files import vehicle_config_path
 
     folder = log if log.is_dir() else log.parent
     candidate = folder / "ihmpcd.toml"
-    return candidate if candidate.exists() else Path(DEFAULT_CONFIG)
+    return candidate if candidate.exists() else vehicle_config_path()
 
 
 def recorded_ticks(log: Path, config: Path | None = None) -> RecordedTicks:

@@ -18,16 +18,16 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import time
-import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import null_space
+
+from configs.schema import FieldError, choice, field, from_table, integer, number
 
 from .basis import LaguerreBasis
 from .problem import Problem, Solution, Status
@@ -37,6 +37,8 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["Controller", "ControllerConfig"]
 
+_POSITIVE = number(0.0, open_lo=True)
+
 _SNAP = 1e-4
 """The governor's step left below this (m, rad) is taken whole."""
 
@@ -44,6 +46,10 @@ _SNAP = 1e-4
 @dataclass(frozen=True)
 class ControllerConfig:
     """The ``[controller]`` table of the vehicle configuration.
+
+    Each field's type and range check is in its metadata (:mod:`configs.schema`), the rules
+    between fields in :meth:`cross_check`; :mod:`configs.vehicle` reads the file. Every key is
+    optional (these defaults, Table I's where the paper gives them).
 
     Attributes
     ----------
@@ -75,68 +81,61 @@ class ControllerConfig:
         MAXITER of a tick on which the governor moves the reference (≥ max_iterations).
     """
 
-    decay_per_s: float = 5.0
-    basis_size: int = 5
-    period_s: float = 0.01
-    backend: str = "daqp"
-    max_iterations: int = 2
-    n_max: int = 135
-    margin: float = 1e-2
-    tolerance: float = 1e-5
-    time_budget_s: float = 0.0
-    exp_degree: int = 5
-    split_ratio: float = 0.3
-    max_refinements: int = 10
-    governor_weight: float = 1e4
-    governor_margin: float = 0.25
-    governor_iterations: int = 3
+    decay_per_s: float = field(5.0, _POSITIVE, "basis decay λ, 1/s")
+    basis_size: int = field(5, integer(1), "number of basis functions s")
+    period_s: float = field(0.01, _POSITIVE, "control period Δ, s")
+    backend: str = field("daqp", choice("daqp", "piqp"), "QP backend")
+    max_iterations: int = field(2, integer(1), "MAXITER of Algorithm 1 per tick")
+    n_max: int = field(135, integer(1), "N_max, the most sampling instants (≥ basis_size)")
+    margin: float = field(1e-2, number(0.0, 1.0, open_hi=True), "relative back-off of the bounds")
+    tolerance: float = field(1e-5, _POSITIVE, "relative QP tolerance")
+    time_budget_s: float = field(0.0, number(0.0), "no new iteration after this, s (0: off)")
+    exp_degree: int = field(5, integer(1), "n_e, Bézier degree of the exponential bound")
+    split_ratio: float = field(
+        0.3, number(0.0, 1.0, open_lo=True, open_hi=True), "de Casteljau split ratio"
+    )
+    max_refinements: int = field(10, integer(0), "certificate refinement depth")
+    governor_weight: float = field(1e4, _POSITIVE, "β, the governor's offset cost")
+    governor_margin: float = field(
+        0.25, number(0.0, 1.0, open_hi=True), "back-off while the governor moves (≥ margin)"
+    )
+    governor_iterations: int = field(
+        3, integer(1), "MAXITER when the governor moves (≥ max_iterations)"
+    )
+
+    def cross_check(self) -> None:
+        """The rules between keys (:func:`configs.schema.from_table` calls it).
+
+        Raises
+        ------
+        configs.schema.FieldError
+            Naming the key at fault.
+        """
+        if self.n_max < self.basis_size:
+            raise FieldError("n_max", f"must be ≥ basis_size = {self.basis_size}, got {self.n_max}")
+        if self.governor_iterations < self.max_iterations:
+            raise FieldError(
+                "governor_iterations",
+                f"must be ≥ max_iterations = {self.max_iterations}, got {self.governor_iterations}",
+            )
+        if self.governor_margin < self.margin:
+            raise FieldError(
+                "governor_margin",
+                f"must lie in [margin, 1) = [{self.margin:g}, 1), got {self.governor_margin!r}",
+            )
 
     @classmethod
-    def from_table(cls, table: dict[str, Any], *, source: str = "<config>") -> ControllerConfig:
-        """Validate a ``[controller]`` table; errors read ``source: controller.key: what``."""
-        kinds = {f.name: f.type for f in dataclasses.fields(cls)}
-        values: dict[str, Any] = {}
-        for key, value in table.items():
-            if key not in kinds:
-                raise ValueError(
-                    f"{source}: controller.{key}: unknown key (known: {', '.join(sorted(kinds))})"
-                )
-            kind = kinds[key]
-            if kind == "str":
-                if not isinstance(value, str):
-                    raise ValueError(f"{source}: controller.{key}: must be a string")
-            elif kind == "int":
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise ValueError(f"{source}: controller.{key}: must be an integer")
-            elif isinstance(value, bool) or not isinstance(value, int | float):
-                raise ValueError(f"{source}: controller.{key}: must be a number")
-            values[key] = float(value) if kind == "float" else value
-        config = cls(**values)
-        for key, ok, what in (
-            ("decay_per_s", config.decay_per_s > 0, "must be > 0"),
-            ("basis_size", config.basis_size >= 1, "must be ≥ 1"),
-            ("period_s", config.period_s > 0, "must be > 0"),
-            ("max_iterations", config.max_iterations >= 1, "must be ≥ 1"),
-            ("n_max", config.n_max >= config.basis_size, "must be ≥ basis_size"),
-            ("margin", 0 <= config.margin < 1, "must lie in [0, 1)"),
-            ("tolerance", config.tolerance > 0, "must be > 0"),
-            ("time_budget_s", config.time_budget_s >= 0, "must be ≥ 0"),
-            ("backend", config.backend in ("daqp", "piqp"), "must be 'daqp' or 'piqp'"),
-            ("governor_weight", config.governor_weight > 0, "must be > 0"),
-            (
-                "governor_iterations",
-                config.governor_iterations >= config.max_iterations,
-                "must be ≥ max_iterations",
-            ),
-            (
-                "governor_margin",
-                config.margin <= config.governor_margin < 1,
-                "must lie in [margin, 1)",
-            ),
-        ):
-            if not ok:
-                raise ValueError(f"{source}: controller.{key}: {what}")
-        return config
+    def from_table(cls, table: Mapping[str, Any], *, source: str = "<config>") -> ControllerConfig:
+        """Validate a ``[controller]`` table; errors read ``source: controller.key: what``.
+
+        :func:`configs.schema.from_table` with this class's field checkers.
+
+        Raises
+        ------
+        configs.schema.ConfigError
+            A :class:`ValueError`.
+        """
+        return from_table(cls, table, source=source, table_name="controller")
 
 
 class Controller:
@@ -208,21 +207,6 @@ class Controller:
             self._projector = null @ np.linalg.solve(gram, null.T @ problem.P_s)
         else:
             self._projector = np.zeros((problem.n_states, problem.n_states))
-
-    @classmethod
-    def from_config(cls, path: str | os.PathLike[str] | None = None) -> Controller:
-        """Build the Flying Platform controller from ``[vehicle]`` and ``[controller]``."""
-        from .models.flying_platform import DEFAULT_CONFIG, FlyingPlatform, FlyingPlatformParams
-
-        file = Path(path) if path is not None else DEFAULT_CONFIG
-        with file.open("rb") as fh:
-            document = tomllib.load(fh)
-        table = document.get("controller", {})
-        if not isinstance(table, dict):
-            raise ValueError(f"{file}: controller: must be a table")
-        config = ControllerConfig.from_table(table, source=str(file))
-        model = FlyingPlatform(FlyingPlatformParams.from_toml(file))
-        return cls.for_model(model, config)
 
     @classmethod
     def for_model(cls, model: Any, config: ControllerConfig | None = None) -> Controller:

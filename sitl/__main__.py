@@ -21,17 +21,14 @@ from types import FrameType
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from mpc.models.flying_platform import (
-    DEFAULT_CONFIG,
-    FlyingPlatform,
-    FlyingPlatformParams,
-)
+from configs import files
+from configs.vehicle import load_vehicle_params
+from mpc.models.flying_platform import FlyingPlatform
 from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 from sitl.clock import LockstepRunner, RealTimeRunner
-from sitl.config import DEFAULT_SITL_CONFIG, SitlConfig, SitlConfigError
+from sitl.config import SitlConfig
 from sitl.link import LinkStats, PtyLink
-from sitl.scenario_file import resolve_scenario
-from sitl.scenarios import SCENARIOS
+from sitl.scenario_file import resolve_scenario, scenario_choices
 from sitl.sim import Simulation, StartCondition
 from sitl.truthlog import TruthLog
 
@@ -49,15 +46,19 @@ def build_parser() -> argparse.ArgumentParser:
         description="Emulate a PX4 (MAVLink 2 on a UART) and the Flying Platform on a pty.",
     )
     parser.add_argument("--link", type=Path, required=True, help="symlink to create to the pty")
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="vehicle TOML")
-    parser.add_argument("--sitl-config", type=Path, default=DEFAULT_SITL_CONFIG, help="SITL TOML")
+    parser.add_argument(
+        "--config", type=Path, default=None, help="vehicle TOML (default: the shipped one)"
+    )
+    parser.add_argument(
+        "--sitl-config", type=Path, default=None, help="SITL TOML (default: the shipped one)"
+    )
     parser.add_argument("--baud", type=int, default=None, help="UART baud (default: sitl.toml)")
     parser.add_argument("--lockstep", action="store_true", help="lockstep clock (docs/sitl.md)")
     parser.add_argument(
         "--scenario",
         default="hover",
         metavar="NAME|FILE.toml",
-        help=f"one of {', '.join(SCENARIOS)}, or a scenario file (docs/flights.md)",
+        help=f"one of {', '.join(scenario_choices())}, or a scenario file (docs/flights.md)",
     )
     parser.add_argument("--duration", type=float, default=None, help="s after OFFBOARD engages")
     parser.add_argument("--seed", type=int, default=0)
@@ -79,17 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _configure(args: argparse.Namespace) -> SitlConfig:
-    cfg = SitlConfig.from_toml(args.sitl_config)
-    link = cfg.link
-    if args.baud is not None:
-        link = dataclasses.replace(link, baud=args.baud)
-    if args.latency_ms is not None:
-        link = dataclasses.replace(link, latency_ms=args.latency_ms)
-    if args.corrupt_rate is not None:
-        link = dataclasses.replace(link, corrupt_rate=args.corrupt_rate)
-    if link.baud <= 0 or link.latency_ms < 0 or not 0.0 <= link.corrupt_rate <= 1.0:
-        raise SitlConfigError("invalid --baud, --latency-ms or --corrupt-rate")
-    return dataclasses.replace(cfg, link=link)
+    """The SITL file with the flags applied, re-validated (``file (command line): link.baud``)."""
+    path = args.sitl_config if args.sitl_config is not None else files.sitl_config_path()
+    cfg = SitlConfig.from_toml(path)
+    link = {"baud": args.baud, "latency_ms": args.latency_ms, "corrupt_rate": args.corrupt_rate}
+    return cfg.with_overrides(path, link=link)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         cfg = _configure(args)
-        model = FlyingPlatform(FlyingPlatformParams.from_toml(args.config))
+        model = FlyingPlatform(load_vehicle_params(args.config))
         scenario = resolve_scenario(args.scenario)
         if args.duration is not None:
             scenario = dataclasses.replace(scenario, duration_s=args.duration)

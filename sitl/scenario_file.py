@@ -1,7 +1,8 @@
 """User scenario files: a :class:`~sitl.scenarios.Scenario` written as TOML (docs/flights.md).
 
-``--scenario`` takes a name of :data:`~sitl.scenarios.SCENARIOS` or a path to such a file
-(:func:`resolve_scenario`). The file is validated strictly, as the daemon's configuration is:
+``--scenario`` takes a name of :data:`~sitl.scenarios.SCENARIOS`, a path to such a file, or
+the name of one shipped in ``configs/scenarios/`` (:func:`resolve_scenario`). The file is
+validated strictly, with the daemon's checkers (:mod:`configs.schema`):
 unknown keys and tables are refused with the list of known ones, numbers must be finite, and
 every error reads ``file: table.key: what is wrong`` (``setpoint[2].position_ned_m``: the third
 ``[[setpoint]]``, counted from 0). The SITL sends the file's set-points as it sends a named
@@ -12,11 +13,12 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from configs import files
+from configs.schema import number, string, vector
 from sitl.config import SitlConfigError
 from sitl.scenarios import (
     SCENARIOS,
@@ -35,6 +37,7 @@ __all__ = [
     "load_scenario_file",
     "parse_scenario",
     "resolve_scenario",
+    "scenario_choices",
 ]
 
 Check = Callable[[Any], Any]
@@ -44,42 +47,12 @@ class ScenarioError(SitlConfigError):
     """An unknown scenario name, or a scenario file that is missing a value or has a wrong one."""
 
 
-# ----------------------------------------------------------------------- checkers
-def _number(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False) -> Check:
-    def check(v: Any) -> float:
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ValueError(f"expected a number, got {v!r}")
-        x = float(v)
-        if not math.isfinite(x):
-            raise ValueError(f"expected a finite number, got {v!r}")
-        if lo is not None and (x <= lo if open_lo else x < lo):
-            raise ValueError(f"must be {'>' if open_lo else '>='} {lo:g}, got {v!r}")
-        if hi is not None and x > hi:
-            raise ValueError(f"must be <= {hi:g}, got {v!r}")
-        return x
-
-    return check
-
-
-def _vector3(v: Any) -> tuple[float, float, float]:
-    if not isinstance(v, list) or len(v) != 3:
-        raise ValueError(f"expected a list of 3 numbers, got {v!r}")
-    try:
-        a, b, c = (_number()(x) for x in v)
-    except ValueError as exc:
-        raise ValueError(f"expected a list of 3 finite numbers, got {v!r} ({exc})") from None
-    return (a, b, c)
-
-
-def _string(v: Any) -> str:
-    if not isinstance(v, str):
-        raise ValueError(f"expected a string, got {v!r}")
-    return v
-
-
-_TIME = _number(0.0)  # s, >= 0
-_DURATION = _number(0.0, open_lo=True)  # s, > 0
-_YAW = _number(-math.pi, math.pi)  # rad
+# The checkers of configs.schema, the mechanism of every table of the project; a scenario file
+# is arrays of tables whose keys are not all the attributes' names, hence the table below.
+_vector3 = vector(3)
+_TIME = number(0.0)  # s, >= 0
+_DURATION = number(0.0, open_lo=True)  # s, > 0
+_YAW = number(-math.pi, math.pi)  # rad
 
 # Each table: the dataclass it builds and, per TOML key, (attribute, check, required).
 _Fields = Mapping[str, tuple[str, Check, bool]]
@@ -113,8 +86,8 @@ _TABLES: dict[str, tuple[type[Any], _Fields]] = {
     ),
 }
 _KEYS: _Fields = {
-    "name": ("name", _string, False),
-    "description": ("description", _string, False),
+    "name": ("name", string, False),
+    "description": ("description", string, False),
     "duration_s": ("duration_s", _DURATION, True),
     "wind_ned_m_s": ("wind_ned_m_s", _vector3, False),
 }
@@ -180,10 +153,7 @@ def parse_scenario(text: str, path: Path | str = "<string>") -> Scenario:
         ``file: table.key: what is wrong``.
     """
     where = str(path)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{where}: invalid TOML: {exc}") from None
+    doc = files.parse_toml(text, where, error=ScenarioError)
     keys = {k: v for k, v in doc.items() if k in _KEYS}
     for name, value in doc.items():
         if name in _KEYS or name in _TABLES:
@@ -209,12 +179,7 @@ def parse_scenario(text: str, path: Path | str = "<string>") -> Scenario:
 
 def load_scenario_file(path: Path | str) -> Scenario:
     """Read and validate a scenario file (see :func:`parse_scenario`)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    return parse_scenario(text, p)
+    return parse_scenario(files.read_text(path, error=ScenarioError), Path(path))
 
 
 def is_scenario_file(spec: str) -> bool:
@@ -222,8 +187,20 @@ def is_scenario_file(spec: str) -> bool:
     return spec.endswith(".toml") or Path(spec).is_file()
 
 
+def scenario_choices() -> tuple[str, ...]:
+    """What ``--scenario`` takes by name: the named scenarios, then the shipped scenario files
+    (``configs/scenarios/*.toml``) whose names are not taken."""
+    shipped = tuple(n for n in files.scenario_names() if n not in SCENARIOS)
+    return (*SCENARIOS, *shipped)
+
+
 def resolve_scenario(spec: str) -> Scenario:
-    """The scenario ``--scenario spec`` means: a named one, else a scenario file.
+    """The scenario ``--scenario spec`` means.
+
+    In this order: a named scenario of :data:`~sitl.scenarios.SCENARIOS`; a scenario file
+    (:func:`is_scenario_file`: ends in ``.toml`` or exists); a scenario file shipped in
+    ``configs/scenarios/`` by its name (``corner`` is ``configs/scenarios/corner.toml``, found
+    through the installed package, from any folder).
 
     Raises
     ------
@@ -234,7 +211,10 @@ def resolve_scenario(spec: str) -> Scenario:
         return SCENARIOS[spec]
     if is_scenario_file(spec):
         return load_scenario_file(spec)
+    shipped = files.scenario_path(spec)
+    if shipped is not None:
+        return load_scenario_file(shipped)
     raise ScenarioError(
-        f"unknown scenario {spec!r}: give one of {', '.join(SCENARIOS)}"
+        f"unknown scenario {spec!r}: give one of {', '.join(scenario_choices())}"
         " or a path to a scenario file (FILE.toml, docs/flights.md)"
     )

@@ -14,30 +14,27 @@ Frames, units and the state and input order follow ``docs/conventions.md``:
 * input ``u = (T_1, T_2, T_3)``, ``T_i = (T_i1, T_i2, T_i3)`` the thrust vector of fan ``i`` in
   the body frame: the force fan ``i`` exerts on the body is ``(T_i1, T_i2, -T_i3)`` in FRD.
 
-Every parameter, its value and its reasoning are in ``docs/model.md``; the values are read from
-``configs/flying_platform.toml``.
+Every parameter, its value and its reasoning are in ``docs/model.md``; the values are in
+``configs/flying_platform.toml``, which :mod:`configs.vehicle` reads (this module reads no file;
+:class:`FlyingPlatformParams` declares its checks in field metadata, :mod:`configs.schema`).
 """
 
 from __future__ import annotations
 
 import math
-import os
-import tomllib
-from dataclasses import dataclass, fields
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["DEFAULT_CONFIG", "FlyingPlatform", "FlyingPlatformParams"]
+from configs.schema import FieldError, check_fields, field, number, vector
+
+__all__ = ["FlyingPlatform", "FlyingPlatformParams"]
 
 FloatArray = NDArray[np.float64]
 
-DEFAULT_CONFIG: Path = Path(__file__).resolve().parents[2] / "configs" / "flying_platform.toml"
-"""The vehicle's parameter file, ``configs/flying_platform.toml`` in the repository."""
-
-_TRIPLES = ("inertia_kg_m2", "fan_azimuth_rad")
+_POSITIVE = number(0.0, open_lo=True)
+_FINITE = number()
 
 
 @dataclass(frozen=True)
@@ -90,138 +87,53 @@ class FlyingPlatformParams:
         the stator vanes cancel the rotor's torque at hover thrust exactly.
     """
 
-    mass_kg: float = 8.0
-    gravity_m_s2: float = 9.81
-    inertia_kg_m2: tuple[float, float, float] = (0.34, 0.34, 0.65)
-    fan_circle_radius_m: float = 0.35
-    fan_azimuth_rad: tuple[float, float, float] = (0.0, 2.0943951023931953, 4.1887902047863905)
-    thrust_point_z_m: float = 0.14
-    duct_lip_z_m: float = -0.08
-    max_fan_thrust_n: float = 40.0
-    flap_limit_rad: float = 0.20943951023931956
-    flap_ratio_c1: float = 2.1213203435596424
-    flap_ratio_c2: float = 1.5
-    duct_mass_flow_hover_kg_s: float = 0.55
-    crosswind_moment_hover_n_m_per_m_s: float = 1.3
-    rotor_angular_momentum_hover_n_m_s: float = 0.15
-    reaction_torque_m: float = 0.002
+    mass_kg: float = field(8.0, _POSITIVE, "total mass, kg")
+    gravity_m_s2: float = field(9.81, _POSITIVE, "gravitational acceleration, m/s²")
+    inertia_kg_m2: tuple[float, float, float] = field(
+        (0.34, 0.34, 0.65), vector(3, 0.0, open_lo=True), "principal inertia about x, y, z, kg·m²"
+    )
+    fan_circle_radius_m: float = field(0.35, _POSITIVE, "radius of the duct-axis circle, m")
+    fan_azimuth_rad: tuple[float, float, float] = field(
+        (0.0, 2.0943951023931953, 4.1887902047863905), vector(3), "azimuth of each duct axis, rad"
+    )
+    thrust_point_z_m: float = field(0.14, _FINITE, "thrust point (flap hinges), FRD z, m")
+    duct_lip_z_m: float = field(-0.08, _FINITE, "duct inlet lips, FRD z, m")
+    max_fan_thrust_n: float = field(40.0, _POSITIVE, "maximum thrust of one fan, N")
+    flap_limit_rad: float = field(
+        0.20943951023931956,
+        number(0.0, math.pi / 2, open_lo=True, open_hi=True),
+        "maximum flap deflection ψ_max, rad",
+    )
+    flap_ratio_c1: float = field(2.1213203435596424, _POSITIVE, "c_1: flap-1 / thrust angle")
+    flap_ratio_c2: float = field(1.5, _POSITIVE, "c_2: flap-2 / thrust angle")
+    duct_mass_flow_hover_kg_s: float = field(
+        0.55, number(0.0), "air mass flow through one duct at hover, kg/s"
+    )
+    crosswind_moment_hover_n_m_per_m_s: float = field(
+        1.3, _FINITE, "crosswind moment of one duct at hover, N·m per m/s"
+    )
+    rotor_angular_momentum_hover_n_m_s: float = field(
+        0.15, _FINITE, "angular momentum of one rotor at hover, N·m·s"
+    )
+    reaction_torque_m: float = field(0.002, _FINITE, "residual reaction torque per N, m")
 
     def __post_init__(self) -> None:
-        problems = self._problems()
-        if problems:
-            key, what = problems[0]
-            raise ValueError(f"vehicle.{key}: {what}")
+        check_fields(self)
+        self.cross_check()
 
-    def _problems(self) -> list[tuple[str, str]]:
-        out: list[tuple[str, str]] = []
-
-        def positive(key: str, value: float) -> None:
-            if not (math.isfinite(value) and value > 0.0):
-                out.append((key, f"must be a finite number > 0, got {value!r}"))
-
-        def finite(key: str, value: float) -> None:
-            if not math.isfinite(value):
-                out.append((key, f"must be finite, got {value!r}"))
-
-        for key in (
-            "mass_kg",
-            "gravity_m_s2",
-            "fan_circle_radius_m",
-            "max_fan_thrust_n",
-            "flap_ratio_c1",
-            "flap_ratio_c2",
-        ):
-            positive(key, getattr(self, key))
-        for key in (
-            "thrust_point_z_m",
-            "duct_lip_z_m",
-            "duct_mass_flow_hover_kg_s",
-            "crosswind_moment_hover_n_m_per_m_s",
-            "rotor_angular_momentum_hover_n_m_s",
-            "reaction_torque_m",
-        ):
-            finite(key, getattr(self, key))
-        if self.duct_mass_flow_hover_kg_s < 0.0:
-            out.append(("duct_mass_flow_hover_kg_s", "must be >= 0"))
-        for key in _TRIPLES:
-            value = getattr(self, key)
-            if len(value) != 3 or not all(math.isfinite(v) for v in value):
-                out.append((key, f"must be three finite numbers, got {value!r}"))
-        if not all(v > 0.0 for v in self.inertia_kg_m2):
-            out.append(("inertia_kg_m2", f"must be > 0, got {self.inertia_kg_m2!r}"))
-        if not (0.0 < self.flap_limit_rad < math.pi / 2):
-            out.append(("flap_limit_rad", f"must lie in (0, pi/2), got {self.flap_limit_rad!r}"))
-        if math.isfinite(self.mass_kg) and math.isfinite(self.gravity_m_s2):
-            hover_n = self.mass_kg * self.gravity_m_s2 / 3.0
-            if not hover_n < self.max_fan_thrust_n:
-                out.append(
-                    ("max_fan_thrust_n", f"must exceed the hover thrust m g / 3 = {hover_n:.3f} N")
-                )
-        return out
-
-    @classmethod
-    def from_toml(cls, path: str | os.PathLike[str] = DEFAULT_CONFIG) -> FlyingPlatformParams:
-        """Read the ``[vehicle]`` table of a TOML file (other tables are ignored).
-
-        Parameters
-        ----------
-        path
-            The TOML file; defaults to :data:`DEFAULT_CONFIG`.
-
-        Returns
-        -------
-        FlyingPlatformParams
+    def cross_check(self) -> None:
+        """The rules between parameters: the fans can lift the vehicle.
 
         Raises
         ------
-        ValueError
-            ``"<file>: vehicle.<key>: <what is wrong>"`` for a missing or unknown key, a value
-            of the wrong type or out of range, or a file that is not valid TOML.
+        configs.schema.FieldError
+            A :class:`ValueError` naming the parameter (``key``).
         """
-        name = os.fspath(path)
-        try:
-            with open(path, "rb") as stream:
-                document = tomllib.load(stream)
-        except tomllib.TOMLDecodeError as error:
-            raise ValueError(f"{name}: not valid TOML: {error}") from error
-        table = document.get("vehicle")
-        if not isinstance(table, dict):
-            raise ValueError(f"{name}: vehicle: missing [vehicle] table")
-        known = {f.name for f in fields(cls)}
-        for key in table:
-            if key not in known:
-                raise ValueError(f"{name}: vehicle.{key}: unknown key")
-        values: dict[str, Any] = {}
-        for key in sorted(known):
-            if key not in table:
-                raise ValueError(f"{name}: vehicle.{key}: missing")
-            values[key] = _parse(name, key, table[key], triple=key in _TRIPLES)
-        try:
-            return cls(**values)
-        except ValueError as error:
-            raise ValueError(f"{name}: {error}") from None
-
-
-def _number(value: object) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    return float(value)
-
-
-def _parse(file: str, key: str, value: object, *, triple: bool) -> Any:
-    if triple:
-        if not isinstance(value, list) or len(value) != 3:
-            raise ValueError(f"{file}: vehicle.{key}: expected a list of 3 numbers, got {value!r}")
-        numbers = [_number(v) for v in value]
-        if any(n is None for n in numbers):
-            raise ValueError(f"{file}: vehicle.{key}: expected a list of 3 numbers, got {value!r}")
-        return tuple(float(n) for n in numbers if n is not None)
-    number = _number(value)
-    if number is None:
-        raise ValueError(
-            f"{file}: vehicle.{key}: expected a number, got {type(value).__name__} {value!r}"
-        )
-    return number
+        hover_n = self.mass_kg * self.gravity_m_s2 / 3.0
+        if not hover_n < self.max_fan_thrust_n:
+            raise FieldError(
+                "max_fan_thrust_n", f"must exceed the hover thrust m g / 3 = {hover_n:.3f} N"
+            )
 
 
 def _skew(vector: FloatArray) -> FloatArray:
@@ -264,8 +176,8 @@ class FlyingPlatform:
     Parameters
     ----------
     params
-        The physical parameters; ``None`` reads :data:`DEFAULT_CONFIG`'s defaults
-        (``FlyingPlatformParams()``).
+        The physical parameters; ``None``: the defaults, ``FlyingPlatformParams()``, which
+        equal the shipped ``configs/flying_platform.toml``.
     """
 
     n_states: int = 12

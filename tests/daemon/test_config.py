@@ -161,3 +161,26 @@ def test_docs_list_every_key_with_its_default() -> None:
         for doc, m in tables:
             got = [g.groups() for g in map(row.match, m.group(1).splitlines()) if g is not None]
             assert got == [(k, _toml_literal(d)) for k, d, _ in rows], f"{doc}: [{name}]"
+
+
+def test_a_file_that_is_not_utf8_is_one_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(BASE.encode() + "[link]\ndevice = '/dev/tty\u00e9'\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match=r"latin1\.toml: not UTF-8 text"):
+        load_config(path)
+
+
+def test_check_config_builds_the_controller(tmp_path: Path) -> None:
+    # ihmpcd --check-config validates the daemon's tables and then [vehicle] and [controller]
+    # through configs.vehicle, with the same `file: table.key: what` errors and exit 2.
+    from daemon.__main__ import build_parser, configure, load_controller, main
+
+    good = ROOT / "configs" / "flying_platform.toml"
+    assert main(["--config", str(good), "--check-config"]) == 0
+    bad = tmp_path / "bad.toml"
+    text = good.read_text(encoding="utf-8")
+    bad.write_text(text.replace("n_max = 135", "n_max = 1.5", 1), encoding="utf-8")
+    cfg = configure(build_parser().parse_args(["--config", str(bad)]))
+    with pytest.raises(ConfigError, match=r"bad\.toml: controller\.n_max: expected an integer"):
+        load_controller(cfg)
+    assert main(["--config", str(bad), "--check-config"]) == 2

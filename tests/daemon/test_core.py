@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from configs.vehicle import load_controller
 from daemon.actuators import ActuatorMap
 from daemon.config import ReferenceConfig, SupervisorConfig
 from daemon.core import ControlCore, Setpoint
@@ -21,7 +22,7 @@ HOVER = (0.0, 0.0, -1.5)
 
 @pytest.fixture(scope="module")
 def controller() -> Controller:
-    return Controller.from_config()
+    return load_controller()
 
 
 class Drive:

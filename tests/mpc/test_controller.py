@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.linalg import expm
 
+from configs.files import vehicle_config_path
+from configs.vehicle import load_controller
 from mpc import Controller, ControllerConfig, LaguerreBasis, Problem, Status
-from mpc.models.flying_platform import DEFAULT_CONFIG, FlyingPlatform
+from mpc.models.flying_platform import FlyingPlatform
+
+DEFAULT_CONFIG = vehicle_config_path()
 
 A2 = np.array([[0.0, 1.0], [0.0, 0.0]])
 B2 = np.array([[0.0], [1.0]])
@@ -23,7 +28,7 @@ def small_controller(**kwargs: object) -> Controller:
 
 @pytest.fixture(scope="module")
 def platform() -> Controller:
-    return Controller.from_config()
+    return load_controller()
 
 
 def test_step_returns_trim_plus_first_input() -> None:
@@ -129,16 +134,25 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace("[controller]\n", "[controller]\nmax_iteration = 3\n", 1))
     with pytest.raises(ValueError, match=r"bad.toml: controller.max_iteration: unknown key"):
-        Controller.from_config(bad)
+        load_controller(bad)
     bad.write_text(text.replace('backend = "daqp"', "backend = 3", 1))
-    with pytest.raises(ValueError, match=r"controller.backend: must be a string"):
-        Controller.from_config(bad)
+    with pytest.raises(ValueError, match=r"controller.backend: expected one of 'daqp', 'piqp'"):
+        load_controller(bad)
     bad.write_text(text.replace('backend = "daqp"', 'backend = "osqp"', 1))
-    with pytest.raises(ValueError, match=r"controller.backend: must be 'daqp' or 'piqp'"):
-        Controller.from_config(bad)
+    with pytest.raises(ValueError, match=r"controller.backend: expected one of 'daqp', 'piqp'"):
+        load_controller(bad)
     bad.write_text(text.replace("period_s = 0.01", "period_s = -0.01", 1))
     with pytest.raises(ValueError, match=r"controller.period_s: must be > 0"):
-        Controller.from_config(bad)
+        load_controller(bad)
+    bad.write_text(text.replace("basis_size = 5 ", "basis_size = 5.0 ", 1))
+    with pytest.raises(ValueError, match=r"controller.basis_size: expected an integer"):
+        load_controller(bad)
+    bad.write_text(text.replace("governor_iterations = 3 ", "governor_iterations = 1 ", 1))
+    with pytest.raises(ValueError, match=r"controller.governor_iterations: must be ≥ max_it"):
+        load_controller(bad)
+    bad.write_text(text.replace("split_ratio = 0.3 ", "split_ratio = 1.0 ", 1))
+    with pytest.raises(ValueError, match=r"controller.split_ratio: must be < 1"):
+        load_controller(bad)
 
 
 def test_from_config_builds_the_flying_platform(platform: Controller) -> None:
@@ -164,3 +178,7 @@ def test_config_file_controller_table_equals_the_defaults() -> None:
     with DEFAULT_CONFIG.open("rb") as fh:
         table = tomllib.load(fh)["controller"]
     assert ControllerConfig.from_table(table) == ControllerConfig()
+    assert set(table) == {f.name for f in dataclasses.fields(ControllerConfig)}  # every key
+    assert ControllerConfig.from_table({}) == ControllerConfig()  # all optional
+    with pytest.raises(ValueError, match=r"^<config>: controller.tolerance: expected a number"):
+        ControllerConfig.from_table({"tolerance": "1e-5"})

@@ -13,7 +13,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from mpc.models.flying_platform import DEFAULT_CONFIG, FlyingPlatform, FlyingPlatformParams
+import mpc
+from configs.files import vehicle_config_path
+from configs.schema import describe
+from configs.vehicle import load_vehicle, load_vehicle_params
+from mpc.models.flying_platform import FlyingPlatform, FlyingPlatformParams
+
+DEFAULT_CONFIG = vehicle_config_path()
 
 MODEL = FlyingPlatform()
 T_Z = MODEL.hover_thrust_n
@@ -318,8 +324,12 @@ def test_euler_kinematics_and_gyroscopic_coupling() -> None:
 
 # ----------------------------------------------------------------------------- config
 def test_defaults_equal_the_config_file() -> None:
-    assert FlyingPlatformParams.from_toml() == FlyingPlatformParams()
-    assert FlyingPlatformParams.from_toml(DEFAULT_CONFIG) == MODEL.params
+    assert load_vehicle_params() == FlyingPlatformParams()
+    assert load_vehicle_params(DEFAULT_CONFIG) == MODEL.params
+    assert load_vehicle() == (FlyingPlatformParams(), mpc.ControllerConfig())
+    from_file = load_vehicle_params()
+    for key, default, _ in describe(FlyingPlatformParams):  # the file lists every default
+        assert getattr(from_file, key) == default
     with DEFAULT_CONFIG.open("rb") as stream:
         document = tomllib.load(stream)
     controller = document["controller"]
@@ -346,25 +356,54 @@ def write_variant(tmp_path: Path, old: str, new: str) -> Path:
 def test_unknown_key_is_rejected_naming_it(tmp_path: Path) -> None:
     path = write_variant(tmp_path, "mass_kg = 8.0", "mass_kg = 8.0\nwing_span_m = 2.0")
     with pytest.raises(ValueError, match=r"variant\.toml: vehicle\.wing_span_m: unknown key"):
-        FlyingPlatformParams.from_toml(path)
+        load_vehicle_params(path)
 
 
 def test_wrong_type_is_rejected_naming_the_key(tmp_path: Path) -> None:
     path = write_variant(tmp_path, "mass_kg = 8.0", 'mass_kg = "8"')
     with pytest.raises(ValueError, match=r"vehicle\.mass_kg: expected a number"):
-        FlyingPlatformParams.from_toml(path)
+        load_vehicle_params(path)
     path = write_variant(tmp_path, "inertia_kg_m2 = [0.34, 0.34, 0.65]", "inertia_kg_m2 = 0.34")
     with pytest.raises(ValueError, match=r"vehicle\.inertia_kg_m2: expected a list of 3"):
-        FlyingPlatformParams.from_toml(path)
+        load_vehicle_params(path)
 
 
 def test_missing_key_and_bad_value_are_rejected(tmp_path: Path) -> None:
     path = write_variant(tmp_path, "reaction_torque_m = 0.002", "")
     with pytest.raises(ValueError, match=r"vehicle\.reaction_torque_m: missing"):
-        FlyingPlatformParams.from_toml(path)
+        load_vehicle_params(path)
     path = write_variant(tmp_path, "mass_kg = 8.0", "mass_kg = -8.0")
     with pytest.raises(ValueError, match=r"vehicle\.mass_kg: must be"):
-        FlyingPlatformParams.from_toml(path)
+        load_vehicle_params(path)
     path = write_variant(tmp_path, "max_fan_thrust_n = 40.0", "max_fan_thrust_n = 20.0")
     with pytest.raises(ValueError, match=r"vehicle\.max_fan_thrust_n: must exceed"):
-        FlyingPlatformParams.from_toml(path)
+        load_vehicle_params(path)
+
+
+def test_range_checks_name_the_key(tmp_path: Path) -> None:
+    cases = [
+        ("flap_limit_rad = 0.20943951023931956", "flap_limit_rad = 1.6", "must be < 1.5708"),
+        (
+            "inertia_kg_m2 = [0.34, 0.34, 0.65]",
+            "inertia_kg_m2 = [0.34, 0, 0.65]",
+            "each must be > 0",
+        ),
+        ("duct_lip_z_m = -0.08", "duct_lip_z_m = nan", "expected a finite number"),
+        ("duct_mass_flow_hover_kg_s = 0.55", "duct_mass_flow_hover_kg_s = -1", "must be >= 0"),
+        ("mass_kg = 8.0", "mass_kg = true", "expected a number, got True"),
+    ]
+    for old, new, what in cases:
+        key = new.split(" =")[0]
+        with pytest.raises(ValueError, match=rf"variant\.toml: vehicle\.{key}: {what}"):
+            load_vehicle_params(write_variant(tmp_path, old, new))
+    path = tmp_path / "no_vehicle.toml"
+    path.write_text("[controller]\n")
+    with pytest.raises(ValueError, match=r"no_vehicle\.toml: vehicle: missing table"):
+        load_vehicle_params(path)
+
+
+def test_direct_construction_is_checked_too() -> None:
+    with pytest.raises(ValueError, match=r"^mass_kg: must be > 0"):
+        FlyingPlatformParams(mass_kg=-1.0)
+    with pytest.raises(ValueError, match=r"^max_fan_thrust_n: must exceed the hover thrust"):
+        FlyingPlatformParams(max_fan_thrust_n=20.0)

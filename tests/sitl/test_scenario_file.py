@@ -19,6 +19,7 @@ from sitl.scenario_file import (
     load_scenario_file,
     parse_scenario,
     resolve_scenario,
+    scenario_choices,
 )
 from sitl.scenarios import SCENARIOS, ForcePulse, LinkDropout, RateImpulse, SetpointEvent
 
@@ -196,6 +197,17 @@ def test_names_and_files_resolve(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match=r"missing\.toml: cannot read"):
         resolve_scenario("missing.toml")
     with pytest.raises(ScenarioError, match="unknown scenario 'nope': give one of hover"):
+        resolve_scenario("nope")
+
+
+def test_shipped_scenario_files_resolve_by_name(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # found through the package, not the current folder
+    assert resolve_scenario("corner") == load_scenario_file(EXAMPLES / "corner.toml")
+    assert resolve_scenario("quick_succession").name == "quick_succession"
+    assert scenario_choices() == (*SCENARIOS, "corner", "quick_succession")
+    with pytest.raises(ScenarioError, match=r"give one of hover.*, corner, quick_succession or"):
         resolve_scenario("nope")
 
 

@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc.models.flying_platform import DEFAULT_CONFIG, FlyingPlatform, FlyingPlatformParams
+from configs.vehicle import load_vehicle_params
+from mpc.models.flying_platform import FlyingPlatform
 from sitl.config import ActuatorConfig
 from sitl.plant import Plant
 
 
 @pytest.fixture(scope="module")
 def model() -> FlyingPlatform:
-    return FlyingPlatform(FlyingPlatformParams.from_toml(DEFAULT_CONFIG))
+    return FlyingPlatform(load_vehicle_params())
 
 
 X_HOVER = np.array([0.0, 0.0, -1.5] + [0.0] * 9)
