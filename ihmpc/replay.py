@@ -41,6 +41,9 @@ same stem next to it)
 
 The controller's configuration is ``--config``, else the ``ihmpcd.toml`` next to the log (as
 ``ihmpc fly`` leaves it), else the project's ``configs/flying_platform.toml``.
+
+Length: the replay, its report and its printed form; the recorded ticks and the CAN
+comparison are in :mod:`ihmpc.replay_ticks` and :mod:`ihmpc.replay_can`.
 """
 
 from __future__ import annotations

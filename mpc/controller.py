@@ -12,6 +12,9 @@ first instant of the predicted input. Across ticks the controller keeps the prev
   The tail of a feasible trajectory is feasible, so a certified prediction stays within its
   bounds for all t (the fallback solution itself reports ``certified = False``: nothing was
   solved that tick).
+
+Length: the controller's configuration, the governor's reference bookkeeping and the
+certified-plan fallback share its per-tick state; one class, docstrings for the maths.
 """
 
 from __future__ import annotations

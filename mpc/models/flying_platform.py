@@ -17,6 +17,9 @@ Frames, units and the state and input order follow ``docs/conventions.md``:
 Every parameter, its value and its reasoning are in ``docs/model.md``; the values are in
 ``configs/flying_platform.toml``, which :mod:`configs.vehicle` reads (this module reads no file;
 :class:`FlyingPlatformParams` declares its checks in field metadata, :mod:`configs.schema`).
+
+Length: the parameters with their checks, the nonlinear model, its analytic linearisation,
+the cost and limits and the actuator map are one vehicle (docs/model.md).
 """
 
 from __future__ import annotations
