@@ -24,7 +24,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 from configs import files
 from configs.vehicle import load_vehicle_params
 from mpc.models.flying_platform import FlyingPlatform
-from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 from sitl.clock import LockstepRunner, RealTimeRunner
 from sitl.config import SitlConfig
 from sitl.link import LinkStats, PtyLink
@@ -118,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     log = TruthLog(args.log_dir) if args.log_dir is not None else None
     can_bus = None
     if args.can_link is not None:
+        # Imported only for a CAN link: the dronecan package costs ~0.2 s to load.
+        from sitl.can.nodes import CanBusEmulator, CanSitlConfig
+
         can_bus = CanBusEmulator(
             CanSitlConfig(),
             max_thrust_n=model.params.max_fan_thrust_n,

@@ -12,6 +12,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,7 +20,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mpc.models.actuator_controls import encode_controls
 from mpc.models.flying_platform import FlyingPlatform
-from sitl.can.nodes import CanBusEmulator
 from sitl.codec import MavlinkCodec
 from sitl.config import SitlConfig
 from sitl.hold import HoldController
@@ -31,6 +31,9 @@ from sitl.scenarios import Scenario, SetpointEvent
 from sitl.sensors import SensorModel, StateEstimate
 from sitl.telemetry import TelemetryContext, build_message
 from sitl.truthlog import TruthLog
+
+if TYPE_CHECKING:
+    from sitl.can.nodes import CanBusEmulator
 
 logger = logging.getLogger(__name__)
 

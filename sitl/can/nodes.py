@@ -17,6 +17,9 @@ the plant out, status frames back. *Engagement*: the first valid RawCommand hand
 actuators from the emulated PX4 to the CAN nodes for the rest of the run (on a real vehicle the
 PX4 is not on these actuators at all; the SITL starts hovering on its own controller so the
 same scenarios can fly). Scenario time counts from engagement.
+
+Frames are made and read by :mod:`sitl.can.transfers` (the ``dronecan`` package), never by the
+daemon's codec: the two ends of the link are independent implementations.
 """
 
 from __future__ import annotations
@@ -30,19 +33,26 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon.can.codec import CanFrame, DecoderCounters, TransferDecoder, TransferEncoder
-from daemon.can.dsdl import (
-    RAW_COMMAND_MAX,
-    SIGNATURES,
-    ActuatorCommand,
-    ActuatorStatus,
-    ArrayCommand,
-    DsdlError,
-    EscStatus,
-    NodeStatus,
-    RawCommand,
-)
 from sitl.can.slcan import BusFrame, SlcanAdapter
+from sitl.can.transfers import (
+    ACTUATOR_STATUS,
+    ARRAY_COMMAND,
+    COMMAND_TYPE_POSITION,
+    COMMAND_TYPE_UNITLESS,
+    ESC_STATUS,
+    HEALTH_OK,
+    HEALTH_WARNING,
+    MODE_OPERATIONAL,
+    NODE_STATUS,
+    RAW_COMMAND,
+    RAW_COMMAND_MAX,
+    DecoderCounters,
+    Message,
+    MessageDecoder,
+    MessageEncoder,
+    PayloadError,
+    finite,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -77,7 +87,7 @@ class CanStats:
     ignored_commands: int = 0  # ArrayCommand elements of another type, non-finite, unknown id
     esc_timeouts: int = 0
     servo_timeouts: int = 0
-    decode_errors: int = 0
+    decode_errors: int = 0  # whole transfers whose payload is too short for its type
     status_frames: int = 0
     decoder: DecoderCounters = field(default_factory=DecoderCounters)
 
@@ -122,10 +132,10 @@ class CanBusEmulator:
         self.on_event = on_event
         self.adapter = SlcanAdapter()
         self.stats = CanStats()
-        self.decoder = TransferDecoder(SIGNATURES)
+        self.decoder = MessageDecoder()
         self.stats.decoder = self.decoder.counters
         nodes = (*config.esc_node_ids, config.servo_node_id)
-        self._encoders = {n: TransferEncoder(source_node_id=n) for n in nodes}
+        self._encoders = {n: MessageEncoder(source_node_id=n) for n in nodes}
         self._pending: collections.deque[tuple[BusFrame, float]] = collections.deque()
         self._tx = bytearray()
         self.esc_cmd = np.zeros(3, dtype=np.int64)
@@ -166,7 +176,7 @@ class CanBusEmulator:
 
     def complete_setpoint(self) -> bool:
         """A RawCommand and an ArrayCommand both arrived since :meth:`clear_step` (lockstep)."""
-        return {RawCommand.DATA_TYPE_ID, ArrayCommand.DATA_TYPE_ID} <= self._got
+        return {RAW_COMMAND.default_dtid, ARRAY_COMMAND.default_dtid} <= self._got
 
     def clear_step(self) -> None:
         """Start collecting the next lockstep period's commands."""
@@ -185,36 +195,38 @@ class CanBusEmulator:
             if stop_at_complete_setpoint and self.complete_setpoint():
                 break
             frame, _ = self._pending.popleft()
-            tr = self.decoder.feed(frame.can_id, frame.data, now_s, extended=frame.extended)
+            try:
+                tr = self.decoder.feed(frame.can_id, frame.data, now_s, extended=frame.extended)
+            except PayloadError as exc:
+                self.stats.decode_errors += 1
+                logger.debug("t=%.3f %s", now_s, exc)
+                continue
             if tr is None:
                 continue
-            try:
-                if tr.data_type_id == RawCommand.DATA_TYPE_ID:
-                    self._on_raw(RawCommand.decode(tr.payload), now_s)
-                    got = True
-                elif tr.data_type_id == ArrayCommand.DATA_TYPE_ID:
-                    self._on_array(ArrayCommand.decode(tr.payload), now_s)
-                    got = True
-            except DsdlError:
-                self.stats.decode_errors += 1
-                continue
+            if tr.data_type_id == RAW_COMMAND.default_dtid:
+                self._on_raw(tr.message, now_s)
+                got = True
+            elif tr.data_type_id == ARRAY_COMMAND.default_dtid:
+                self._on_array(tr.message, now_s)
+                got = True
             self._got.add(tr.data_type_id)
         if stop_at_complete_setpoint:
             return self.complete_setpoint()
         return got
 
-    def _on_raw(self, msg: RawCommand, now_s: float) -> None:
+    def _on_raw(self, msg: Message, now_s: float) -> None:
         self.stats.raw_commands += 1
+        cmd = list(msg.cmd)
         for fan, index in enumerate(self.config.esc_indices):
-            if index < len(msg.cmd):
-                self.esc_cmd[fan] = msg.cmd[index]
+            if index < len(cmd):
+                self.esc_cmd[fan] = cmd[index]
                 self.esc_cmd_s[fan] = now_s
         if self.engaged_s is None:
             self.engaged_s = now_s
             logger.info("t=%.3f CAN engaged: actuators follow the ESC and servo nodes", now_s)
             self._event(now_s, "can_engaged", "")
 
-    def _on_array(self, msg: ArrayCommand, now_s: float) -> None:
+    def _on_array(self, msg: Message, now_s: float) -> None:
         self.stats.array_commands += 1
         for c in msg.commands:
             j = self._flap_pos.get(c.actuator_id)
@@ -222,9 +234,9 @@ class CanBusEmulator:
             if j is None or not math.isfinite(v):
                 self.stats.ignored_commands += 1
                 continue
-            if c.command_type == ActuatorCommand.POSITION:
+            if c.command_type == COMMAND_TYPE_POSITION:
                 angle = v
-            elif c.command_type == ActuatorCommand.UNITLESS:
+            elif c.command_type == COMMAND_TYPE_UNITLESS:
                 angle = v * self.max_flap_rad
             else:
                 self.stats.ignored_commands += 1
@@ -273,10 +285,10 @@ class CanBusEmulator:
             for i, node in enumerate(cfg.esc_node_ids):
                 frac = min(max(float(actuators[i]) / self.max_thrust_n, 0.0), 1.0)
                 cmd_frac = min(max(float(commands[i]) / self.max_thrust_n, 0.0), 1.0)
-                msg = EscStatus(
+                msg = ESC_STATUS(
                     error_count=0,
-                    voltage=cfg.supply_voltage_v,
-                    current=cfg.max_current_a * frac**1.5,
+                    voltage=finite("voltage", cfg.supply_voltage_v),
+                    current=finite("current", cfg.max_current_a * frac**1.5),
                     temperature=300.0,
                     rpm=round(cfg.max_rpm * math.sqrt(frac)),
                     power_rating_pct=round(100 * cmd_frac),
@@ -286,24 +298,25 @@ class CanBusEmulator:
         if now_s + 1e-9 >= self._next_act_s:
             self._next_act_s = now_s + 1.0 / cfg.actuator_status_rate_hz
             for j, aid in enumerate(cfg.actuator_ids):
-                pos = float(actuators[3 + j])
-                self._send(cfg.servo_node_id, ActuatorStatus(aid, pos, 0.0, 0.0, 127))
+                msg = ACTUATOR_STATUS(
+                    actuator_id=aid,
+                    position=finite("position", actuators[3 + j]),
+                    force=0.0,
+                    speed=0.0,
+                    power_rating_pct=127,  # unknown
+                )
+                self._send(cfg.servo_node_id, msg)
         if now_s + 1e-9 >= self._next_node_s:
             self._next_node_s = now_s + 1.0 / cfg.node_status_rate_hz
             uptime = int(now_s - self._start_s)
-            for i, node in enumerate(cfg.esc_node_ids):
-                health = NodeStatus.HEALTH_WARNING if self._esc_timed_out[i] else 0
-                self._send(node, NodeStatus(uptime, health, NodeStatus.MODE_OPERATIONAL))
-            health = NodeStatus.HEALTH_WARNING if any(self._servo_timed_out) else 0
-            self._send(cfg.servo_node_id, NodeStatus(uptime, health, NodeStatus.MODE_OPERATIONAL))
+            timed_out = [*self._esc_timed_out, any(self._servo_timed_out)]
+            for node, dead in zip((*cfg.esc_node_ids, cfg.servo_node_id), timed_out, strict=True):
+                health = HEALTH_WARNING if dead else HEALTH_OK
+                msg = NODE_STATUS(uptime_sec=uptime, health=health, mode=MODE_OPERATIONAL)
+                self._send(node, msg)
 
-    def _send(self, node: int, msg: EscStatus | ActuatorStatus | NodeStatus) -> None:
-        frames: list[CanFrame] = self._encoders[node].encode(
-            priority=self.config.status_priority,
-            data_type_id=msg.DATA_TYPE_ID,
-            signature=msg.SIGNATURE,
-            payload=msg.encode(),
-        )
-        for f in frames:
-            self._tx += self.adapter.encode_to_host(BusFrame(f.can_id, f.data, True))
+    def _send(self, node: int, msg: Message) -> None:
+        frames = self._encoders[node].encode(msg, priority=self.config.status_priority)
+        for can_id, data in frames:
+            self._tx += self.adapter.encode_to_host(BusFrame(can_id, data, True))
         self.stats.status_frames += len(frames)

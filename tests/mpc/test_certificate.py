@@ -106,7 +106,10 @@ def test_certificate_never_says_satisfied_when_the_grid_finds_a_violation(
     if cert.satisfied is False:
         ((_, t),) = cert.violations
         value = row @ BASIS(t)
-        assert value > upper or value < lower  # a true point of violation
+        # A point of violation, or one on the bound to rounding next to it (hypothesis found a
+        # curve 5.9e-5 below a bound set at its grid minimum, reported at an instant where it
+        # equals the bound to 4e-15); the exact check below confirms the violation.
+        assert value > upper - tol or value < lower + tol
         assert exact  # the exact check agrees
     if violated_on_grid:
         assert cert.satisfied is not True

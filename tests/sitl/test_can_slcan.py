@@ -1,5 +1,9 @@
 """The SITL's CAN side: the Lawicel adapter, the emulated nodes, and python-can's slcan interface
-over a real pty talking to them."""
+over a real pty talking to them.
+
+The SITL's DroneCAN is pydronecan's (sitl/can/transfers.py) and the daemon's is its own codec:
+these tests put the daemon's codec on the other end, so the two independent ends must agree.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +16,23 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from daemon.can.backend import CanBackend, zero_command
-from daemon.can.codec import TransferDecoder, TransferEncoder
-from daemon.can.dsdl import SIGNATURES, ActuatorStatus, EscStatus, NodeStatus, RawCommand
+from daemon.can.codec import CanFrame, TransferDecoder, TransferEncoder, message_can_id
+from daemon.can.dsdl import (
+    SIGNATURES,
+    ActuatorCommand,
+    ActuatorStatus,
+    ArrayCommand,
+    EscStatus,
+    NodeStatus,
+    RawCommand,
+    float16_value,
+)
 from daemon.config import CanConfig
+from sitl.can import transfers as dc
 from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 from sitl.can.slcan import BusFrame, SlcanAdapter
 from sitl.link import LinkStats, PtyLink
@@ -82,6 +98,119 @@ def test_nodes_follow_commands_and_time_out() -> None:
             if tr is not None:
                 kinds.append(tr.data_type_id)
     assert kinds.count(1034) == 3 and kinds.count(1011) == 6 and kinds.count(341) == 4
+
+
+def _daemon_frames(msg: RawCommand | ArrayCommand, enc: TransferEncoder) -> list[CanFrame]:
+    return enc.encode(
+        priority=8, data_type_id=msg.DATA_TYPE_ID, signature=msg.SIGNATURE, payload=msg.encode()
+    )
+
+
+def _sitl_decode(dec: dc.MessageDecoder, frames: list[CanFrame], t_s: float = 0.0) -> dc.Received:
+    out = [dec.feed(f.can_id, f.data, t_s) for f in frames]
+    assert all(r is None for r in out[:-1]) and out[-1] is not None
+    return out[-1]
+
+
+_F16 = st.integers(0, 0xFFFF).map(float16_value).filter(math.isfinite)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    cmd=st.lists(st.integers(-8192, 8191), max_size=20),
+    commands=st.lists(st.tuples(st.integers(0, 255), st.integers(0, 255), _F16), max_size=15),
+    tid=st.integers(0, 40),
+)
+def test_the_daemons_commands_decode_in_the_sitl(
+    cmd: list[int], commands: list[tuple[int, int, float]], tid: int
+) -> None:
+    """Any RawCommand and ArrayCommand the daemon's codec makes, read by pydronecan's."""
+    enc = TransferEncoder(source_node_id=100)
+    for _ in range(tid):  # advance the transfer ids
+        enc.encode(priority=8, data_type_id=1030, signature=RawCommand.SIGNATURE, payload=b"")
+    dec = dc.MessageDecoder()
+    raw = _sitl_decode(dec, _daemon_frames(RawCommand(tuple(cmd)), enc))
+    assert raw.data_type_id == 1030 and raw.source_node_id == 100 and raw.priority == 8
+    assert raw.transfer_id == tid % 32 and list(raw.message.cmd) == cmd
+    msg = ArrayCommand(tuple(ActuatorCommand(*c) for c in commands))
+    arr = _sitl_decode(dec, _daemon_frames(msg, enc))
+    got = [(c.actuator_id, c.command_type, c.command_value) for c in arr.message.commands]
+    assert got == commands and arr.transfer_id == 0  # a counter per data type
+    assert dec.counters.transfers == 2 and dec.counters.malformed == dec.counters.crc_errors == 0
+
+
+def test_the_sitls_status_frames_are_the_daemons_codecs() -> None:
+    """Frame for frame (ids, tail bytes, transfer ids per type, CRC) as the daemon's encoder
+    would make them, for values that float16 holds exactly."""
+    ours = dc.MessageEncoder(source_node_id=21)
+    theirs = TransferEncoder(source_node_id=21)
+    for k in range(35):  # transfer ids wrap at 32
+        pairs: list[tuple[dc.Message, EscStatus | ActuatorStatus | NodeStatus]] = [
+            (
+                dc.ESC_STATUS(error_count=k, voltage=22.25, current=-3.5, temperature=300.0,
+                              rpm=-1000 * k, power_rating_pct=k, esc_index=k % 32),
+                EscStatus(k, 22.25, -3.5, 300.0, -1000 * k, k, k % 32),
+            ),
+            (
+                dc.ACTUATOR_STATUS(actuator_id=k, position=0.125, force=0.0, speed=-2.0,
+                                   power_rating_pct=127),
+                ActuatorStatus(k, 0.125, 0.0, -2.0, 127),
+            ),
+        ]  # fmt: skip
+        if k % 3 == 0:
+            pairs.append(
+                (dc.NODE_STATUS(uptime_sec=k, health=1, mode=0), NodeStatus(k, 1, 0)),
+            )
+        for mine, want in pairs:
+            frames = ours.encode(mine, priority=16)
+            expect = theirs.encode(
+                priority=16,
+                data_type_id=want.DATA_TYPE_ID,
+                signature=want.SIGNATURE,
+                payload=want.encode(),
+            )
+            assert frames == [(f.can_id, f.data) for f in expect]
+    with pytest.raises(ValueError, match="priority"):
+        ours.encode(dc.NODE_STATUS(), priority=32)
+    with pytest.raises(ValueError, match="non-finite"):
+        dc.finite("position", math.nan)
+
+
+def test_the_sitls_decoder_counts_what_it_drops() -> None:
+    dec = dc.MessageDecoder()
+    c = dec.counters
+    enc = TransferEncoder(source_node_id=100)
+    cmds = tuple(ActuatorCommand(i, 1, 0.25) for i in range(1, 7))
+    good = _daemon_frames(ArrayCommand(cmds), enc)  # 4 frames
+    cid = good[0].can_id
+    feed = dec.feed
+    assert feed(0x123, b"\x01\xc0", 0.0, extended=False) is None  # 11-bit id
+    assert feed(cid | 0x80, good[0].data, 0.0) is None  # service frame
+    assert feed(message_can_id(8, 4242, 100), b"\x00\xc0", 0.0) is None  # unknown data type
+    assert feed(cid & ~0x7F, b"\x00\xc0", 0.0) is None  # anonymous (source 0)
+    assert c.foreign == 4 and c.malformed == 0
+    feed(cid, b"", 0.0)  # no tail byte
+    feed(cid, good[1].data, 0.0)  # continues nothing
+    feed(cid, good[0].data[:-1] + bytes((good[0].data[-1] ^ 0x20,)), 0.0)  # start, toggle 1
+    feed(cid, good[0].data, 0.0)
+    feed(cid, good[2].data, 0.0)  # toggle skipped (frame 1 missing)
+    assert c.malformed == 4 and c.transfers == 0
+    bad = bytearray(good[2].data)
+    bad[0] ^= 0xFF
+    out = [feed(cid, d, 0.0) for d in (good[0].data, good[1].data, bytes(bad), good[3].data)]
+    assert out == [None] * 4 and c.crc_errors == 1
+    feed(cid, good[0].data, 1.0)  # a partial transfer older than the timeout is dropped
+    assert feed(cid, good[1].data, 2.5) is None and c.timeouts == 1 and c.malformed == 5
+    tr = _sitl_decode(dec, good, 3.0)
+    assert [x.command_value for x in tr.message.commands] == [0.25] * 6 and c.transfers == 1
+    # A whole transfer whose payload is too short for its type: the emulator's decode_errors.
+    with pytest.raises(dc.PayloadError, match="1030"):
+        feed(message_can_id(8, 1030, 100), b"\x01\xc0", 3.0)  # 8 bits: not one int14
+    assert c.transfers == 2 and c.frames == 4 + 5 + 4 + 2 + 4 + 1
+    bus = _emulator()
+    bus.receive(b"O\r", 0.0)
+    bus.receive(b"T08040664201C0\r", 0.0)
+    assert not bus.process(0.0) and bus.stats.decode_errors == 1 and not bus.engaged
 
 
 def _pump(link: PtyLink, bus: CanBusEmulator, stop: threading.Event, t0: float) -> None:

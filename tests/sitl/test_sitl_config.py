@@ -181,9 +181,5 @@ def test_the_configuration_does_not_import_the_daemon() -> None:
     assert not _daemon_imports([*paths, *(REPO / "configs").rglob("*.py")])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sitl/can/nodes.py still imports daemon.can (the DroneCAN part of the SITL issue)",
-)
 def test_nothing_under_sitl_imports_the_daemon() -> None:
     assert not _daemon_imports(list((REPO / "sitl").rglob("*.py")))
