@@ -259,6 +259,7 @@ def _goto(
     events = goto_events(hold_ticks, seed)
     ticks = events[-1][0] + hold_ticks
     ctrl = Controller.for_model(model, cfg)
+    ctrl.track_shifted_cost = True
     _warm_up(ctrl)
     return _fly(ctrl, "goto", ticks, events, noise, seed)
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -202,6 +203,8 @@ class Controller:
         self._bad_state = False
         self._effective: FloatArray | None = None
         self._no_plan = False
+        self.track_shifted_cost = False
+        """Fill :attr:`Solution.shifted_cost` on every certified tick (4 µs; benchmarks)."""
         self._zero_reference = np.zeros(problem.n_states)
         # P_s-orthogonal projection onto null(A): the steady state nearest to a state.
         null = null_space(problem.A)
@@ -300,7 +303,9 @@ class Controller:
         req = self._zero_reference if reference is None else np.asarray(reference, np.float64)
         T = None if frame is None else np.asarray(frame, dtype=np.float64)
         self.ticks += 1
-        if not (np.isfinite(xs).all() and np.isfinite(req).all()) or (
+        # One reduction for both (a sum is finite only if every term is; an overflow to inf
+        # flags absurd values too).
+        if not math.isfinite(float(xs.sum()) + float(req.sum())) or (
             T is not None and not np.isfinite(T).all()
         ):
             # Not a solver failure but bad input: say so once per run of bad ticks, not 100/s.
@@ -361,13 +366,12 @@ class Controller:
             # taken at once: a plan 0.1 mm or 0.1 mrad off its reference is the same plan.
             remaining = (1.0 - kappa) * step
             eff = req if np.abs(remaining).max() <= _SNAP else eff + kappa * step
-        shifted_cost = self._shifted_cost()
-        solution = dataclasses.replace(
-            solution,
-            requested_reference=req,
-            effective_reference=eff,
-            shifted_cost=shifted_cost,
-        )
+        # The solution was just made by Problem.solve and is held by no one else: its
+        # controller fields are filled in place (dataclasses.replace costs 5 µs a tick).
+        object.__setattr__(solution, "requested_reference", req)
+        object.__setattr__(solution, "effective_reference", eff)
+        if self.track_shifted_cost:
+            object.__setattr__(solution, "shifted_cost", self._shifted_cost())
         self._effective = eff
         self._no_plan = False
         self._accept(solution)

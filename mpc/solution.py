@@ -92,7 +92,8 @@ class Solution:
     effective_reference: FloatArray | None = field(default=None, repr=False)
     """Controller only: the reference this plan is solved for (the governor's)."""
     shifted_cost: float = float("nan")
-    """Controller only: J of the previous certified plan shifted by the tick (NaN if none)."""
+    """Controller only: J of the previous certified plan shifted by the tick (NaN if none; on
+    a certified tick only with ``Controller.track_shifted_cost``)."""
 
     @property
     def ok(self) -> bool:
