@@ -10,7 +10,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from daemon.state import StateEstimator, deviation_yaw_fixed, wrap_pi
+from daemon.state import (
+    StateEstimator,
+    deviation_yaw_fixed,
+    state_vector,
+    wrap_pi,
+    yaw_fixed_frame,
+)
 
 mav = mavlink.MAVLink(None, 1, 1)
 angles = st.floats(-3.1, 3.1)
@@ -97,3 +103,29 @@ def test_composite_source_and_reboot() -> None:
     assert s.rates_frd_rad_s == (1, 2, 3) and s.euler_rad[2] == pytest.approx(1.0)
     est.update(mav.local_position_ned_encode(100, 1, 2, 3, 0.1, 0, 0), 0.004)
     assert est.reboots == 1
+
+
+@given(
+    st.floats(-math.pi, math.pi),
+    st.floats(-0.5, 0.5),
+    st.floats(-0.5, 0.5),
+    st.floats(-3.0, 3.0),
+    st.floats(-10.0, 10.0),
+)
+def test_the_core_frame_gives_the_yaw_fixed_deviation(
+    yaw: float, roll: float, pitch: float, reference_yaw: float, offset_m: float
+) -> None:
+    """``frame @ (x − r)`` — what the control core feeds the controller — equals the explicit
+    formula :func:`deviation_yaw_fixed` (kept as its readable definition and this oracle)."""
+    est = StateEstimator("odometry")
+    s = est.update(_odom(_q(roll, pitch, yaw), (1.0, -0.5, 0.2)), 0.0)
+    assert s is not None
+    ref_pos = (offset_m, -2.0, -1.0)
+    state, x, frame = np.zeros(12), np.zeros(12), np.eye(12)
+    state_vector(s, state)
+    yaw_fixed_frame(state, reference_yaw, x, frame)
+    r = np.zeros(12)
+    r[0:3], r[8] = ref_pos, reference_yaw
+    np.testing.assert_allclose(
+        frame @ (x - r), deviation_yaw_fixed(s, ref_pos, reference_yaw), atol=1e-9
+    )
