@@ -88,6 +88,14 @@ def plot_flight(log_dir: Path, output: Path, *, dpi: int = 110) -> Path:
             e = r["state"][:, i] - r["reference"][:, i]
             ax_err.plot(tick_t, e, label=f"{a} (NED)", lw=1.0, color=_FAN_COLOURS[i])
         ax_err.set_title("position error, estimate − set-point (no truth log)", fontsize=9)
+    if r is not None and tick_t is not None and "effective_reference" in (r.dtype.names or ()):
+        # The reference governor's effective reference (docs/algorithm.md §7), where it differs
+        # from the requested one: the vehicle chases it toward a far set-point.
+        gap = r["effective_reference"][:, :3] - r["reference"][:, :3]
+        if np.nanmax(np.abs(gap), initial=0.0) > 1e-6:
+            for i, a in enumerate(_AXES):
+                ax_err.plot(tick_t, gap[:, i], ls="--", lw=0.8, color=_FAN_COLOURS[i],
+                            label=f"{a} effective reference")  # fmt: skip
     for sign in (1, -1):
         ax_err.axhline(sign * RECOVERY_THRESHOLD_M, ls=":", lw=0.8, color="grey")
     ax_err.set_ylabel("m")

@@ -99,12 +99,12 @@ class ControllerConfig:
         0.3, number(0.0, 1.0, open_lo=True, open_hi=True), "de Casteljau split ratio"
     )
     max_refinements: int = field(10, integer(0), "certificate refinement depth")
-    governor_weight: float = field(1e4, _POSITIVE, "β, the governor's offset cost")
+    governor_weight: float = field(1.0, _POSITIVE, "β, the governor's offset cost")
     governor_margin: float = field(
         0.25, number(0.0, 1.0, open_hi=True), "back-off while the governor moves (≥ margin)"
     )
     governor_iterations: int = field(
-        3, integer(1), "MAXITER when the governor moves (≥ max_iterations)"
+        5, integer(1), "MAXITER when the governor moves (≥ max_iterations)"
     )
 
     def cross_check(self) -> None:
@@ -202,6 +202,7 @@ class Controller:
         self.fallbacks = 0
         self._bad_state = False
         self._effective: FloatArray | None = None
+        self._requested: FloatArray | None = None
         self._no_plan = False
         self.track_shifted_cost = False
         """Fill :attr:`Solution.shifted_cost` on every certified tick (4 µs; benchmarks)."""
@@ -257,6 +258,7 @@ class Controller:
         """Forget the previous solution and the governor's reference (e.g. after FAILSAFE)."""
         self._last = None
         self._effective = None
+        self._requested = None
         self._seed, self._seed_signs = self._initial_times, self._initial_signs
 
     @property
@@ -317,6 +319,17 @@ class Controller:
         eff = self._effective
         if eff is None:
             eff = self._nearest_reference(xs, req, T)
+        deadline = start_ns + self.time_budget_ns if self.time_budget_ns else None
+        new_request = self._requested is None or not np.array_equal(req, self._requested)
+        if new_request:
+            self._requested = req.copy()
+            if eff is not req and not np.array_equal(eff, req):
+                # A new request is passed through as it is when its plan certifies (the
+                # paper's behaviour: a 1 m shift uses the whole authority); the governor moves
+                # the reference only toward a request that is not admissible at once.
+                direct = self._direct(xs, req, T, deadline)
+                if direct is not None:
+                    return self._accepted(direct, req, req, start_ns)
         step = req - eff
         dev = xs - eff
         if T is not None:
@@ -324,7 +337,6 @@ class Controller:
         direction = None
         if step.any():
             direction = step if T is None else T @ step
-        deadline = start_ns + self.time_budget_ns if self.time_budget_ns else None
         try:
             solution = self.problem.solve(
                 dev,
@@ -341,20 +353,26 @@ class Controller:
             logger.exception("Algorithm 1 raised; falling back to the previous prediction")
             return self._fallback(Status.SOLVER_ERROR, start_ns, req, eff)
         if not solution.certified:
-            # Once more at κ = 0 with the ordinary back-off (the shifted certified plan is a
-            # candidate of (6) for the reference it was solved for, not always of the QP with
-            # the governor's larger one), continuing the exchange from the instants it reached.
-            try:
-                solution = self.problem.solve(
-                    dev,
-                    sample_times=np.concatenate([self._seed, solution.sample_times]),
-                    max_iterations=self.governor_iterations,
-                    n_max=self.n_max,
-                    deadline_ns=deadline,
-                )
-            except Exception:
-                logger.exception("Algorithm 1 raised; falling back to the previous prediction")
-                return self._fallback(Status.SOLVER_ERROR, start_ns, req, eff)
+            # Once more at κ = 0, continuing the exchange from the instants it reached: first
+            # with the governor's reserve if the reference is moving (plans alternating between
+            # two back-offs make the inputs chatter from bound to bound), then with the
+            # ordinary back-off (the shifted certified plan is a candidate of (6), not always
+            # of the QP with the larger one).
+            for reserve in (True, False) if direction is not None else (False,):
+                try:
+                    solution = self.problem.solve(
+                        dev,
+                        sample_times=np.concatenate([self._seed, solution.sample_times]),
+                        max_iterations=self.governor_iterations,
+                        n_max=self.n_max,
+                        deadline_ns=deadline,
+                        reserve=reserve,
+                    )
+                except Exception:
+                    logger.exception("Algorithm 1 raised; falling back to the previous prediction")
+                    return self._fallback(Status.SOLVER_ERROR, start_ns, req, eff)
+                if solution.certified:
+                    break
             if direction is not None:
                 direction = None
                 solution = dataclasses.replace(solution, fraction=0.0)
@@ -366,6 +384,12 @@ class Controller:
             # taken at once: a plan 0.1 mm or 0.1 mrad off its reference is the same plan.
             remaining = (1.0 - kappa) * step
             eff = req if np.abs(remaining).max() <= _SNAP else eff + kappa * step
+        return self._accepted(solution, req, eff, start_ns)
+
+    def _accepted(
+        self, solution: Solution, req: FloatArray, eff: FloatArray, start_ns: int
+    ) -> tuple[FloatArray, Solution]:
+        """Apply a certified solution for effective reference ``eff``."""
         # The solution was just made by Problem.solve and is held by no one else: its
         # controller fields are filled in place (dataclasses.replace costs 5 µs a tick).
         object.__setattr__(solution, "requested_reference", req)
@@ -377,6 +401,27 @@ class Controller:
         self._accept(solution)
         u = self.trim_input + solution.input_coefficients @ self.problem.basis.initial_value
         return u, solution
+
+    def _direct(
+        self, xs: FloatArray, req: FloatArray, T: FloatArray | None, deadline: int | None
+    ) -> Solution | None:
+        """The plan toward ``req`` itself, if it certifies (else None)."""
+        dev = xs - req
+        if T is not None:
+            dev = T @ dev
+        try:
+            solution = self.problem.solve(
+                dev,
+                sample_times=self._seed,
+                warm_signs=self._seed_signs,
+                max_iterations=self.max_iterations,
+                n_max=self.n_max,
+                deadline_ns=deadline,
+            )
+        except Exception:
+            logger.exception("Algorithm 1 raised on the direct step; governing instead")
+            return None
+        return solution if solution.certified else None
 
     def _nearest_reference(
         self, x: FloatArray, req: FloatArray, T: FloatArray | None

@@ -115,7 +115,8 @@ class Problem:
         Certificate parameters of Table I (``n_e`` = 5, 0.3, 10).
     governor_weight
         β of the reference governor's offset cost ``½β(1 + 1/β − κ)²·dᵀP_s d`` (:meth:`solve`
-        with ``direction``); large β moves the reference as far as feasibility allows.
+        with ``direction``); a large β moves the reference as far as feasibility allows, β = 1
+        keeps it inside (docs/algorithm.md §7).
     governor_margin
         Relative back-off of the QP's bounds while the governor moves the reference (≥
         ``margin``): input authority kept in reserve for what the model does not predict.
@@ -138,7 +139,7 @@ class Problem:
         exp_degree: int = 5,
         split_ratio: float = 0.3,
         max_refinements: int = 10,
-        governor_weight: float = 1e4,
+        governor_weight: float = 1.0,
         governor_margin: float | None = None,
     ) -> None:
         A_ = _matrix("A", A)
@@ -237,9 +238,12 @@ class Problem:
         self._qp_upper = np.minimum(hi * shrink, INFINITY)
         self.governor_weight = float(governor_weight)
         self.governor_margin = g_margin
+        # The reserve's bounds (certified while governing) and, backed off from them by the
+        # ordinary margin, the governed QP's.
         g_shrink = 1.0 - g_margin
-        self._gov_lower = np.maximum(lo * g_shrink, -INFINITY)
-        self._gov_upper = np.minimum(hi * g_shrink, INFINITY)
+        self._res_lower, self._res_upper = lo * g_shrink, hi * g_shrink
+        self._gov_lower = np.maximum(lo * g_shrink * shrink, -INFINITY)
+        self._gov_upper = np.minimum(hi * g_shrink * shrink, INFINITY)
         self._backend_name = backend
         finite = np.abs(np.concatenate([lo, hi]))
         finite = finite[np.isfinite(finite) & (finite > 0)]
@@ -263,7 +267,11 @@ class Problem:
         return 0.5 * float(x @ self.P_s @ x)
 
     def _sampled_rows(
-        self, times: FloatArray, base: FloatArray, gov: _Governor | None = None
+        self,
+        times: FloatArray,
+        base: FloatArray,
+        gov: _Governor | None = None,
+        reserve: bool = False,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """QP rows for instants ``times``: ``lower' − o ≤ G ξ ≤ upper' − o``.
 
@@ -277,9 +285,10 @@ class Problem:
         G = (tau.T @ self._KN_by_tau).reshape(rows, self.n_free)
         offset = (base @ tau).T  # (N, n_c), instant-major like G
         if gov is None:
-            lower = (self._qp_lower - offset).reshape(-1)
-            upper = (self._qp_upper - offset).reshape(-1)
-            return G, lower, upper
+            lo, hi = (
+                (self._gov_lower, self._gov_upper) if reserve else (self._qp_lower, self._qp_upper)
+            )
+            return G, (lo - offset).reshape(-1), (hi - offset).reshape(-1)
         G_aug = np.zeros((rows + 1, self.n_free + 1))
         G_aug[:rows, : self.n_free] = G
         G_aug[:rows, self.n_free] = (gov.per_unit @ tau).T.reshape(-1)
@@ -320,6 +329,7 @@ class Problem:
         max_iterations: int = 2,
         n_max: int = 135,
         deadline_ns: int | None = None,
+        reserve: bool = False,
     ) -> Solution:
         r"""Algorithm 1: iterative constraint sampling for initial state ``x0``.
 
@@ -353,6 +363,11 @@ class Problem:
             paper's implementation.
         deadline_ns
             ``time.perf_counter_ns()`` value after which no further iteration starts.
+        reserve
+            Back the QP's bounds off by ``governor_margin`` even without ``direction`` (the
+            controller's κ = 0 retry while the reference moves: the same reserve as the
+            governed ticks around it, so consecutive plans do not alternate between two
+            back-offs).
 
         Returns
         -------
@@ -398,8 +413,12 @@ class Problem:
         converged = False
         iterations = 0
         xi = np.zeros(self.n_free)
+        governed = gov is not None or reserve
+        fast_lo, fast_hi = (
+            (self._res_lower, self._res_upper) if governed else (self.lower, self.upper)
+        )
         if (gov is None or 0.0 <= kappa <= 1.0) and self.kernel.hull_check(
-            base, self.lower, self.upper
+            base, fast_lo, fast_hi
         ).all():
             # The unconstrained optimum is proven feasible for all t: it is the optimum of (6)
             # and, being feasible at every instant, the solution of (9) on I_0 too.
@@ -440,7 +459,7 @@ class Problem:
             )
         while True:
             iterations += 1
-            G, qlo, qhi = self._sampled_rows(times, base, gov)
+            G, qlo, qhi = self._sampled_rows(times, base, gov, reserve)
             if iterations == 1 and np.all(qlo <= 0.0) and np.all(qhi >= 0.0):
                 # The unconstrained minimiser is feasible: it solves (9) exactly.
                 xi = np.zeros(self.n_free)
@@ -468,7 +487,7 @@ class Problem:
                     coeffs = coeffs + (kappa - gov.star) * gov.root * gov.per_unit
                     x_now = x - kappa * gov.direction
             history.append(self.unconstrained_cost(x_now) + 0.5 * float(xi @ xi))
-            certificate, new = self._check(coeffs, governed=gov is not None)
+            certificate, new = self._check(coeffs, governed=governed)
             if certificate.satisfied is True:
                 status, converged = Status.CERTIFIED, True
                 break
@@ -564,13 +583,17 @@ class Problem:
         computed: when they show a violation of the true bounds the Bézier refinement could only
         confirm it, so it is skipped; otherwise the refinement decides.
         """
-        proven = self.kernel.hull_check(coeffs, self.lower, self.upper)
+        # While governing, the certified bounds are the reserve's (inside the true ones): the
+        # shifted plan then keeps the reserve for all t, so the next tick's reserve problem
+        # has it as a candidate (docs/algorithm.md §7).
+        lower, upper = (self._res_lower, self._res_upper) if governed else (self.lower, self.upper)
+        proven = self.kernel.hull_check(coeffs, lower, upper)
         if proven.all():
             return _PROVEN, _NO_TIMES
         rows = np.flatnonzero(~proven)
         c = coeffs[rows]
         t, f = _candidates(self.basis, c)
-        lo, hi = self.lower[rows, None], self.upper[rows, None]
+        lo, hi = lower[rows, None], upper[rows, None]
         if governed:
             qlo, qhi = self._gov_lower[rows, None], self._gov_upper[rows, None]
         else:
@@ -588,7 +611,7 @@ class Problem:
         breakpoints = np.zeros_like(coeffs)
         breakpoints[rows] = t
         open_rows = rows[~monotone]
-        return self.kernel.refine(coeffs, self.lower, self.upper, open_rows, breakpoints), new
+        return self.kernel.refine(coeffs, lower, upper, open_rows, breakpoints), new
 
     def _failed(
         self,

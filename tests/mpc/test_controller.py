@@ -147,7 +147,7 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
     bad.write_text(text.replace("basis_size = 5 ", "basis_size = 5.0 ", 1))
     with pytest.raises(ValueError, match=r"controller.basis_size: expected an integer"):
         load_controller(bad)
-    bad.write_text(text.replace("governor_iterations = 3 ", "governor_iterations = 1 ", 1))
+    bad.write_text(text.replace("governor_iterations = 5 ", "governor_iterations = 1 ", 1))
     with pytest.raises(ValueError, match=r"controller.governor_iterations: must be ≥ max_it"):
         load_controller(bad)
     bad.write_text(text.replace("split_ratio = 0.3 ", "split_ratio = 1.0 ", 1))

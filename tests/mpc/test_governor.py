@@ -86,17 +86,24 @@ def test_any_box_reference_from_a_plausible_state_keeps_a_certified_plan(
     assert shifted <= 2
 
 
-def test_a_feasible_step_is_taken_whole_and_the_first_tick_starts_at_the_vehicle() -> None:
+def test_a_clear_step_is_taken_whole_and_the_first_tick_starts_at_the_vehicle() -> None:
     ctrl = Controller.for_model(FlyingPlatform())
     x = np.zeros(12)
     x[:3] = (2.0, -1.0, 0.5)
     x[8] = 0.3
-    # A small step is admissible at once: κ ≈ 1, the effective reference is the requested one.
+    # A step whose plan keeps clear of the bounds is taken at once: κ = 1.
     requested = x.copy()
-    requested[0] += 0.2
+    requested[0] += 0.05
     _, sol = ctrl.step(x, requested)
-    assert sol.certified and sol.fraction > 0.999
+    assert sol.certified and sol.fraction == 1.0
     np.testing.assert_array_equal(sol.effective_reference, requested)
+    # A larger request whose own plan certifies is passed through as it is, constraints active
+    # (the paper's behaviour): the governor only moves toward requests not admissible at once.
+    further = requested.copy()
+    further[0] += 1.0
+    _, sol = ctrl.step(x, further)
+    assert sol.certified and sol.fraction == 1.0 and sol.iterations >= 2
+    np.testing.assert_array_equal(sol.effective_reference, further)
     # After a reset the governor starts again at the steady state nearest the vehicle (its
     # position and yaw) and moves along the segment from there toward the request.
     ctrl.reset()
@@ -143,7 +150,7 @@ def test_a_certified_governed_plan_holds_its_bounds_on_a_dense_grid(seed: int) -
     x0[3:6] = rng.normal(size=3) * 0.5
     d = np.zeros(12)
     d[:3] = rng.uniform(BOX_MIN_M, BOX_MAX_M)
-    sol = p.solve(x0, direction=d, max_iterations=3)
+    sol = p.solve(x0, direction=d, max_iterations=6)
     assert sol.certified and 0.0 <= sol.fraction <= 1.0
     t = np.linspace(0.0, 6.0, 6001)
     rows = p.C @ np.vstack([sol.state(t), sol.input(t)])
