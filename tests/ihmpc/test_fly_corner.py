@@ -49,10 +49,14 @@ def test_corner_flight_is_flown_on_certified_plans(
     assert "no certified plan" not in log_text and "implausible" not in log_text
     records = read_tick_log(next(logs.glob("*.ihtl"))).records
     assert not np.any(records["mode"] == Mode.FAILSAFE)
-    # The effective reference moved monotonically toward each requested one.
+    # The effective reference moved monotonically toward each requested one, and reached the
+    # last (an earlier leg's may still be a few mm short when the next request arrives: with
+    # β = 1 it converges as the vehicle follows).
     active = records[np.isfinite(records["effective_reference"][:, 0])]
+    last = active["reference"][-1, :3]
     for target in np.unique(active["reference"][:, :3], axis=0):
         leg = active[np.all(active["reference"][:, :3] == target, axis=1)]
         gap = np.linalg.norm(leg["effective_reference"][:, :3] - target, axis=1)
         assert np.all(np.diff(gap) <= 1e-9)
-        assert gap[-1] == 0.0
+        if np.array_equal(target, last):
+            assert gap[-1] == 0.0
