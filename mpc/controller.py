@@ -396,7 +396,9 @@ class Controller:
         object.__setattr__(solution, "effective_reference", eff)
         if self.track_shifted_cost:
             object.__setattr__(solution, "shifted_cost", self._shifted_cost())
-        self._effective = eff
+        # A copy when it is the caller's array: a reference changed in place must still be a
+        # new request, not a step already taken.
+        self._effective = eff.copy() if eff is req else eff
         self._no_plan = False
         self._accept(solution)
         u = self.trim_input + solution.input_coefficients @ self.problem.basis.initial_value

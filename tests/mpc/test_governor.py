@@ -244,3 +244,15 @@ def test_problem_with_too_few_basis_functions_names_s_times_m() -> None:
     C[0, 6] = 1.0
     with pytest.raises(ProblemError, match=r"s·m = 5·1 = 5 < n = 6.*s ≥ 6"):
         Problem(A, B, np.eye(6), np.eye(1), C, [-1.0], [1.0], LaguerreBasis(5, 5.0))
+
+
+def test_a_reference_changed_in_place_is_still_governed() -> None:
+    ctrl = Controller.for_model(FlyingPlatform())
+    reference = np.zeros(12)
+    reference[0] = 0.05
+    _, first = ctrl.step(np.zeros(12), reference)  # passed through: the effective reference
+    assert first.certified and first.fraction == 1.0  # is the request
+    reference[0] = -4.5  # the same array, now a request the plan cannot reach at once
+    _, sol = ctrl.step(np.zeros(12), reference)
+    assert sol.certified and 0.0 < sol.fraction < 1.0
+    assert sol.effective_reference is not None and sol.effective_reference[0] > -4.5
