@@ -33,7 +33,7 @@ import numpy.typing as npt
 from daemon.actuators import ActuatorCommand, ActuatorMap
 from daemon.config import ReferenceConfig
 from daemon.recorder import TickStatus
-from daemon.state import wrap_pi, yaw_fixed_frame
+from daemon.state import MAV_FRAME_LOCAL_NED, wrap_pi, yaw_fixed_frame
 from daemon.supervisor import Mode, Plausibility, Supervisor, Transition
 
 logger = logging.getLogger(__name__)
@@ -42,9 +42,10 @@ FloatArray = npt.NDArray[np.float64]
 
 __all__ = ["ControlCore", "Setpoint", "TickResult"]
 
-_POSITION_IGNORE = 0b111
-_YAW_IGNORE = 1 << 10
-MAV_FRAME_LOCAL_NED = 1
+POSITION_TARGET_POSITION_IGNORE = 0b111
+"""SET_POSITION_TARGET_LOCAL_NED ``type_mask`` bits: x, y, z ignored."""
+POSITION_TARGET_YAW_IGNORE = 1 << 10
+"""SET_POSITION_TARGET_LOCAL_NED ``type_mask`` bit: yaw ignored."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,7 +134,7 @@ class ControlCore:
     def request_setpoint(
         self,
         position_ned_m: tuple[float, float, float],
-        yaw_rad: float,
+        yaw_rad: float | None,
         *,
         frame: int,
         type_mask: int,
@@ -141,16 +142,19 @@ class ControlCore:
         """A set-point from a peer (SET_POSITION_TARGET_LOCAL_NED's fields).
 
         Returns None when it is accepted (or equal to the current one), else why it is
-        refused. With YAW_IGNORE in ``type_mask`` the current yaw is kept.
+        refused. With YAW_IGNORE in ``type_mask`` (or ``yaw_rad`` None) the current yaw is kept.
         """
         cfg = self.reference_config
         if not cfg.accept_setpoints:
             return "setpoints disabled"
         if frame != MAV_FRAME_LOCAL_NED:
             return f"frame {frame} not LOCAL_NED"
-        if type_mask & _POSITION_IGNORE:
+        if type_mask & POSITION_TARGET_POSITION_IGNORE:
             return "no position"
-        yaw = self.setpoint.yaw_rad if type_mask & _YAW_IGNORE else float(yaw_rad)
+        if yaw_rad is None or type_mask & POSITION_TARGET_YAW_IGNORE:
+            yaw = self.setpoint.yaw_rad
+        else:
+            yaw = float(yaw_rad)
         if not all(math.isfinite(v) for v in (*position_ned_m, yaw)):
             return "not finite"
         lo, hi = cfg.box_min_ned_m, cfg.box_max_ned_m

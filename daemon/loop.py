@@ -220,7 +220,7 @@ class ControlLoop:
         before = core.setpoint
         why = core.request_setpoint(
             position_ned_m,
-            math.nan if yaw_rad is None else yaw_rad,  # YAW_IGNORE is in type_mask
+            yaw_rad,
             frame=frame,
             type_mask=type_mask,
         )

@@ -47,6 +47,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from daemon.codec import CodecCounters, MavlinkCodec
 from daemon.config import MavlinkConfig, OffboardConfig
+from daemon.core import POSITION_TARGET_YAW_IGNORE
 from daemon.state import (
     MSG_ATTITUDE_QUATERNION,
     MSG_HIGHRES_IMU,
@@ -66,10 +67,7 @@ MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 PX4_MAIN_MODE_OFFBOARD = 6
 MAV_RESULT_ACCEPTED = 0
-MAV_FRAME_LOCAL_NED = 1
 #: SET_POSITION_TARGET_LOCAL_NED type_mask bits: x, y, z ignored; yaw ignored.
-POSITION_TARGET_POSITION_IGNORE = 0b111
-POSITION_TARGET_YAW_IGNORE = 1 << 10
 MAV_SEVERITY_CRITICAL = 2
 MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_NOTICE = 5

@@ -20,18 +20,17 @@ import pytest
 from pymavlink.dialects.v20 import common
 
 from daemon.config import MavlinkConfig, OffboardConfig
+from daemon.core import POSITION_TARGET_YAW_IGNORE
 from daemon.mavlink_role import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_SET_MESSAGE_INTERVAL,
-    MAV_FRAME_LOCAL_NED,
     MAV_TYPE_ONBOARD_CONTROLLER,
-    POSITION_TARGET_YAW_IGNORE,
     PX4_MAIN_MODE_OFFBOARD,
     MavlinkRole,
 )
 from daemon.memlink import MemoryLink
-from daemon.state import MSG_ODOMETRY, StateEstimator
+from daemon.state import MAV_FRAME_LOCAL_NED, MSG_ODOMETRY, StateEstimator
 
 AUTOPILOT = (1, 1)
 US = (1, 191)
