@@ -443,12 +443,17 @@ class Controller:
             delta = np.linalg.solve(T, delta)
         return np.asarray(req + delta)
 
-    def _shifted_cost(self) -> float:
-        last = self._last
-        if last is None:
-            return float("nan")
+    def _shifted(self, last: Solution) -> FloatArray:
+        """``last``'s coefficients shifted by the tick (``e^{M_λΔ}`` on each row)."""
         s = self.problem.basis.size
-        eta = (last.coefficients.reshape(-1, s) @ self._shift).reshape(-1)
+        return (last.coefficients.reshape(-1, s) @ self._shift).reshape(-1)
+
+    def _shifted_cost(self, eta: FloatArray | None = None) -> float:
+        """J of the previous certified plan shifted by the tick (NaN without one)."""
+        if eta is None:
+            if self._last is None:
+                return float("nan")
+            eta = self._shifted(self._last)
         return 0.5 * float(eta @ self.problem.H @ eta)
 
     def predicted_input(self, elapsed_s: float) -> FloatArray:
@@ -534,8 +539,7 @@ class Controller:
                 effective_reference=eff,
             )
             return self.trim_input.copy(), fallback
-        s = self.problem.basis.size
-        shifted = (last.coefficients.reshape(-1, s) @ self._shift).reshape(-1)
+        shifted = self._shifted(last)
         # This tick solved nothing usable: no certificate, cost or iterations of its own. The
         # shifted tail of a certified prediction stays within the bounds for all t, and it
         # belongs to the effective reference it was solved for, which therefore stays.
@@ -554,7 +558,7 @@ class Controller:
             fraction=0.0,
             requested_reference=req,
             effective_reference=self._effective,
-            shifted_cost=0.5 * float(shifted @ self.problem.H @ shifted),
+            shifted_cost=self._shifted_cost(shifted),
         )
         # The next fallback continues the prediction from here; its active instants shift on.
         moved = last.active_times - self.period_s
