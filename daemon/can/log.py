@@ -45,41 +45,100 @@ DEFAULT_ACTUATOR_IDS = (1, 2, 3, 4, 5, 6)
 class CanLogWriter:
     """candump ``.log`` writer on its own thread.
 
+    A frame is recorded as the transport hands it over (``T``: after ``bus.send`` accepted it;
+    ``R``: as received), so the log holds what went on the bus, not what was queued.
+    :meth:`close` writes every frame handed over before it; one handed over after it (a
+    sender thread that outlived the transport's join) is counted in :attr:`frames_lost`, not
+    silently queued behind the end marker. A write error (a full disk) drops that frame
+    (counted) and is logged once, its recovery once.
+
     Parameters
     ----------
     path : Path
         The ``.log`` file (created; parent must exist).
     channel : str
         Channel name written on each line (no whitespace).
+
+    Attributes
+    ----------
+    frames : int
+        Frames written.
+    write_errors : int
+        Failed writes (each loses its frame).
     """
+
+    #: Longest wait for the writer thread to drain at :meth:`close`, s.
+    CLOSE_TIMEOUT_S = 5.0
 
     def __init__(self, path: Path, *, channel: str = "can0") -> None:
         self.path = Path(path)
         self.channel = channel
+        self.frames = 0
+        self.write_errors = 0
         self._writer = can.Logger(str(self.path))
         self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
+        self._lock = threading.Lock()  # orders the end marker against late frames
+        self._closed = False
+        self._late = 0  # frames handed over after close
         self._thread = threading.Thread(target=self._run, name="can-log", daemon=True)
         self._thread.start()
-        self.frames = 0
 
     def __call__(self, msg: can.Message) -> None:
         """Queue one frame (thread-safe, never blocks)."""
         msg.channel = self.channel
-        self._queue.put(msg)
+        with self._lock:
+            if self._closed:
+                self._late += 1
+                if self._late == 1:
+                    logger.warning(
+                        "CAN log %s: frame handed over after close, not recorded", self.path
+                    )
+                return
+            self._queue.put(msg)
+
+    @property
+    def frames_lost(self) -> int:
+        """Frames not written: write errors, and frames handed over after :meth:`close`."""
+        return self.write_errors + self._late
 
     def _run(self) -> None:
+        failing = False
         while (msg := self._queue.get()) is not None:
             try:
                 self._writer.on_message_received(msg)
-                self.frames += 1
-            except Exception:  # a full disk must not kill the thread silently
-                logger.exception("CAN log write failed")
+            except Exception as exc:  # a full disk must not kill the thread, nor flood the log
+                self.write_errors += 1  # one frame each
+                if not failing:
+                    logger.error("CAN log %s: write failed: %s; frames dropped", self.path, exc)
+                    failing = True
+                continue
+            self.frames += 1
+            if failing:
+                failing = False
+                logger.warning(
+                    "CAN log %s: writing again (%d frames lost so far)", self.path, self.frames_lost
+                )
 
     def close(self) -> None:
-        """Write what is queued, then close the file."""
-        self._queue.put(None)
-        self._thread.join(timeout=2.0)
-        self._writer.stop()
+        """Write what is queued, then close the file (blocks for at most CLOSE_TIMEOUT_S)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._queue.put(None)
+        self._thread.join(timeout=self.CLOSE_TIMEOUT_S)
+        if self._thread.is_alive():
+            logger.warning(
+                "CAN log %s: writer still busy after %.0f s; closing anyway",
+                self.path,
+                self.CLOSE_TIMEOUT_S,
+            )
+        try:
+            self._writer.stop()
+        except OSError as exc:  # the last buffered lines could not be written
+            logger.error("CAN log %s: close failed: %s", self.path, exc)
+        if self.frames_lost:
+            logger.warning("CAN log %s: %d frames not recorded", self.path, self.frames_lost)
 
 
 @dataclass(frozen=True, slots=True)

@@ -257,7 +257,8 @@ class CanTransport:
         if thread is not None:
             with self._cv:
                 self._closing = True
-                if not drain:
+                if not drain:  # a dead bus: what was queued is lost, and counted
+                    self.counters.frames_dropped += len(self._queue)
                     self._queue.clear()
                 self._cv.notify_all()
             thread.join(timeout=1.0)

@@ -108,8 +108,13 @@ def _check_bounds(f: CanFlight) -> None:
     assert (np.abs(sent["actuators"]) <= 1).all()
     # One RawCommand + ArrayCommand per sent tick (the SITL, and so the bus, is gone before
     # the SIGTERM: no stop commands here; test_can_transport checks them), and the CAN log
-    # holds exactly what the tick log says was commanded.
-    assert len(cmds) == len(sent)
+    # holds exactly what the tick log says was commanded — but for the answer to the SITL's
+    # last state when the SITL exits (and its slcan pty dies) while that answer is queued: the
+    # tick log's `sent` is "queued for the bus", and the daemon then logs the bus lost.
+    assert len(sent) - len(cmds) in (0, 1)
+    if len(cmds) < len(sent):
+        assert "CAN bus lost" in f.stderr
+        sent = sent[: len(cmds)]
     assert cmds.fan_control == pytest.approx(sent["actuators"][:, :3], abs=2e-4)
     assert cmds.flap_rad == pytest.approx(sent["actuators"][:, 8:14] * LIMIT, abs=2e-4)
 

@@ -44,12 +44,14 @@ def test_roundtrip_and_truncation(tmp_path: Path) -> None:
         full = 100 - -(-cut // RECORD_SIZE)
         assert len(part.records) == full
         assert np.array_equal(part.records, log.records[:full])
-    # A corrupt record ends the readable part (no garbage past it).
+    # A corrupt record is skipped, the rest read (test_recorder_faults has the details).
     bad = bytearray(data)
     bad[len(data) - 50 * RECORD_SIZE + 3] ^= 0xFF
     p = tmp_path / "bad.ihtl"
     p.write_bytes(bytes(bad))
-    assert len(read_tick_log(p).records) == 50
+    damaged = read_tick_log(p)
+    assert len(damaged.records) == 99 and 50 not in damaged.records["tick"]
+    assert (damaged.gaps, damaged.skipped_bytes, damaged.ignored_bytes) == (1, RECORD_SIZE, 0)
 
 
 def test_not_a_log(tmp_path: Path) -> None:
