@@ -9,15 +9,76 @@ Sources (``[mavlink] state_source``):
 * ``"odometry"``: ODOMETRY (331) alone. ``frame_id`` must be MAV_FRAME_LOCAL_NED (1) or
   MAV_FRAME_LOCAL_FRD (20); the velocity is rotated to NED when ``child_frame_id`` is
   MAV_FRAME_BODY_FRD (12) (PX4's choice), taken as is for LOCAL_NED/LOCAL_FRD; the rates
-  are body FRD. Every ODOMETRY is a new state.
+  are body FRD. Each valid ODOMETRY on an advancing clock (below) is a new state.
 * ``"composite"``: ATTITUDE_QUATERNION (31, attitude and rates) + LOCAL_POSITION_NED (32,
   position and NED velocity) + HIGHRES_IMU (105, gyro rates, used instead of the
   quaternion message's rates when fresher). A new state is produced on each
   LOCAL_POSITION_NED once an attitude is known; its receive time is the *oldest* of the
   parts used, so its age is conservative.
 
-A message with a non-finite field, or a quaternion whose norm is off by more than 10 %,
-is rejected and counted; the previous state stays (and ages).
+A message with a non-finite field, a quaternion whose norm is off by more than 10 %, or (ODOMETRY)
+a frame it does not know is rejected and counted; the previous state stays (and ages).
+
+Autopilot clock
+---------------
+The receive time alone cannot tell a fresh state from an old one sent again, so a state must
+also be new on the autopilot's clock (``time_usec``, ``time_boot_ms``) and move that clock as
+much as the receive clock moved. Compared with the last *accepted* state (Δt_ap on the
+autopilot's clock, Δt_rx on ours, error e = Δt_ap − Δt_rx, tolerance
+τ = max(0.25 s, 0.5·Δt_rx)):
+
+* Δt_ap = 0 (``frozen_clock``) or Δt_ap < 0 (``backward_clock``): not a new state, whatever its
+  receive time. :meth:`StateEstimator.update` returns None and ``latest`` keeps the last
+  accepted state, which ages on the receive clock until the supervisor sees it stale.
+* Δt_ap > 0 and |e| ≤ τ: a new state (the hot path: a few float operations).
+* e > τ (``clock_jump``: the autopilot clock ran ahead) or e < −τ (``late``: the state is
+  older than its arrival says): not accepted either.
+
+0.25 s is an order of magnitude above the bunching a serial link and this process produce
+(a USB-serial latency timer of up to 16 ms, one read holding several periods' states, a slow
+solve or a garbage collection of tens of ms: states that arrive together in one read with
+advancing autopilot times are all accepted), and an order below what deserves the name of a
+jump (seconds to hours) or a reboot (a few seconds of silence). The relative term is for long
+intervals without an accepted state (a paused stream, a run of rejected states), where the two
+clocks' rates matter more than jitter: 50 % admits a lockstep simulator running at 0.5–1.5×
+real time and still calls a 1 h jump a jump unless nothing was accepted for 40 min. What this
+does not see: a step in link latency below τ (the supervisor's receive age bounds the gap
+before it; once delivered, the data are at most τ older than their arrival says).
+
+A clock that jumped (ahead, behind or back) would leave the estimator stuck on the old base, so
+the states the clock rules reject (frozen ones excepted: a stopped clock makes no base) are also
+chained: each must be consistent (the rule above) with the previous one. Once **5** consecutive
+states are, over at least two receive times (one read of old states bunched behind a stall
+carries no evidence of a clock's rate), the fifth is accepted as the first state on a new time
+base: ``clock_jumps`` += 1, one WARNING. So a jump costs 4 rejected states (40 ms at 100 Hz); a
+lone state 1 h ahead costs one; a jump and a jump back cost 4 each and are no reboot; a lockstep
+simulator that waited longer than τ for us comes back this way. By timing alone a clock stepped
+back and a replay of its history are the same: either is taken after 5 states.
+
+**Lockstep** (``lockstep=True``, the daemon's ``--lockstep``, for a simulator that steps only
+when we answer): the simulator's clock and ours are decoupled by design (it runs as fast as we
+answer, and stands still while it waits), and while it waits for our first set-point it sends its
+t = 0 state again. So in lockstep a state whose clock advanced by any amount *or not at all* is
+taken (a repeat is counted in ``repeats``); a clock going back follows the rules below. A real
+autopilot never runs in lockstep, so the frozen-clock rule holds wherever it matters.
+
+A clock that went back is a **reboot** only if the role said the autopilot's HEARTBEAT had
+stopped for longer than the link timeout (:meth:`StateEstimator.heartbeat_gap`) since the last
+accepted state, and the new boot time is no more than the time since that state (+ 0.25 s): a
+rebooted autopilot cannot have been up longer than it was silent. A reboot is accepted at once
+as the new base: ``reboots`` += 1 (the role then asks for the streams again). A state that
+comes before the autopilot's first HEARTBEAT after its reboot is rejected like any other
+backward one; were 5 to come first, the new base would already be taken as a clock jump (the
+role asks for the streams on the returning HEARTBEAT anyway). :meth:`StateEstimator.reset`
+(a reconnect) forgets the time base.
+
+In composite mode the clock is LOCAL_POSITION_NED's ``time_boot_ms``; a part whose own autopilot
+time lags the position's (an attitude sent again unchanged) is dated back by that lag, so the
+state's receive time, and so its age, stays conservative.
+
+Each rejection is counted by reason (:data:`REJECTION_REASONS`: ``rejected_by_reason``,
+``rejected`` the total); :meth:`StateEstimator.take_rejections` gives the counts since its last
+call, for a report at most once a second.
 
 The controller's deviation vector (:func:`deviation_yaw_fixed`) is expressed in the
 yaw-fixed frame: NED rotated about z by the current yaw ψ, so position error and velocity
@@ -46,6 +107,23 @@ MSG_LOCAL_POSITION_NED = 32
 MSG_HIGHRES_IMU = 105
 _GYRO_BITS = 0b111000  # HIGHRES_IMU fields_updated: xgyro, ygyro, zgyro
 
+CLOCK_TOLERANCE_S = 0.25
+"""Autopilot vs receive clock advance between accepted states, absolute part, s."""
+CLOCK_TOLERANCE_FRACTION = 0.5
+"""Idem, relative part (of the receive-time advance)."""
+CLOCK_JUMP_STATES = 5
+"""Consecutive consistent states that make a new time base after a clock jump."""
+REJECTION_REASONS = (
+    "nonfinite",
+    "bad_quaternion",
+    "bad_frame",
+    "frozen_clock",
+    "backward_clock",
+    "late",
+    "clock_jump",
+)
+"""Why a message or state is rejected (the keys of ``StateEstimator.rejected_by_reason``)."""
+
 
 @dataclass(frozen=True, slots=True)
 class VehicleState:
@@ -54,7 +132,7 @@ class VehicleState:
     Attributes
     ----------
     t_rx_s : float
-        Monotonic receive time (oldest part), s.
+        Monotonic receive time (the oldest part's, a lagging part dated back), s.
     time_boot_us : int
         Autopilot's timestamp of the message, µs since its boot.
     position_ned_m, velocity_ned_m_s : tuple of 3 floats
@@ -217,6 +295,21 @@ def _unit(q: Any) -> tuple[float, float, float, float] | None:
     return (w / n, x / n, y / n, z / n)
 
 
+def _quaternion_reason(q: Any) -> str:
+    """Why :func:`_unit` refused ``q`` (off the hot path)."""
+    return "nonfinite" if not _finite(*(float(v) for v in q)) else "bad_quaternion"
+
+
+def _consistent(d_ap_us: int, d_rx_s: float) -> bool:
+    """Whether an autopilot clock advance matches a receive clock advance (module docstring)."""
+    if d_ap_us <= 0:
+        return False
+    tol = CLOCK_TOLERANCE_FRACTION * d_rx_s
+    if tol < CLOCK_TOLERANCE_S:
+        tol = CLOCK_TOLERANCE_S
+    return abs(d_ap_us * 1e-6 - d_rx_s) <= tol
+
+
 class StateEstimator:
     """Assembles :class:`VehicleState` from state messages (no filtering, no prediction).
 
@@ -224,20 +317,53 @@ class StateEstimator:
     ----------
     source : {"odometry", "composite"}
         Which messages make the state.
+
+    Attributes
+    ----------
+    latest : VehicleState or None
+        The last accepted state.
+    rejected : int
+        Messages and states rejected, in all.
+    rejected_by_reason : dict[str, int]
+        The same by reason (every key of :data:`REJECTION_REASONS`); read only.
+    clock_jumps : int
+        New time bases taken after a clock jump (module docstring).
+    reboots : int
+        Autopilot reboots: clock back after a :meth:`heartbeat_gap`.
+    received, last_rx_s : dict[int, ...]
+        Per state message id: how many arrived, and the last one's receive time, s.
     """
 
-    def __init__(self, source: str) -> None:
+    def __init__(self, source: str, *, lockstep: bool = False) -> None:
         if source not in ("odometry", "composite"):
             raise ValueError(f"unknown state source {source!r}")
         self.source = source
+        self.lockstep = lockstep
+        self.repeats = 0
+        """Lockstep only: states taken again with the autopilot clock unchanged."""
         self.latest: VehicleState | None = None
         self.rejected = 0
+        self.rejected_by_reason: dict[str, int] = dict.fromkeys(REJECTION_REASONS, 0)
+        self._rejected_taken = dict(self.rejected_by_reason)
+        self._rejected_total_taken = 0
         self.received: dict[int, int] = {}
         self.last_rx_s: dict[int, float] = {}
-        self._att: tuple[float, tuple[float, float, float, float], tuple[float, ...]] | None = None
-        self._gyro: tuple[float, tuple[float, float, float]] | None = None
-        self._boot_us = -1
+        # Composite parts: (receive time s, autopilot time µs, values).
+        self._att: tuple[float, int, tuple[float, float, float, float], tuple[float, ...]] | None
+        self._att = None
+        self._gyro: tuple[float, int, tuple[float, float, float]] | None = None
+        self.clock_jumps = 0
         self.reboots = 0
+        # Time base: the last accepted state's autopilot time (µs, −1: none) and receive time.
+        self._base_us = -1
+        self._base_rx_s = 0.0
+        self._heartbeat_gap = False
+        # Candidate new base: its last state's autopilot and receive times, its first
+        # state's receive time, its length (0: none).
+        self._chain_us = 0
+        self._chain_rx_s = 0.0
+        self._chain_first_rx_s = 0.0
+        self._chain_len = 0
 
     @property
     def primary_id(self) -> int:
@@ -249,10 +375,32 @@ class StateEstimator:
         return None if self.latest is None else now_s - self.latest.t_rx_s
 
     def reset(self) -> None:
-        """Forget all state (after a reconnect)."""
+        """Forget all state and the time base (after a reconnect); counters stay."""
         self.latest = None
         self._att = None
         self._gyro = None
+        self._base_us = -1
+        self._heartbeat_gap = False
+        self._chain_len = 0
+
+    def heartbeat_gap(self) -> None:
+        """The autopilot's HEARTBEAT is back after a silence longer than the link timeout.
+
+        Until the next accepted state, a state whose clock is behind (and whose boot time is
+        no more than the time since the last accepted state) is taken as a reboot, at once.
+        """
+        self._heartbeat_gap = True
+
+    def take_rejections(self) -> dict[str, int]:
+        """Rejections since the last call, by reason (only the reasons that occurred)."""
+        if self.rejected == self._rejected_total_taken:
+            return {}
+        now = self.rejected_by_reason
+        taken = self._rejected_taken
+        out = {k: n - taken[k] for k, n in now.items() if n != taken[k]}
+        self._rejected_taken = dict(now)
+        self._rejected_total_taken = self.rejected
+        return out
 
     def update(self, msg: Any, t_rx_s: float) -> VehicleState | None:
         """Take one message; return the new state when it completes one.
@@ -263,6 +411,12 @@ class StateEstimator:
             Any message; irrelevant ones are ignored.
         t_rx_s : float
             Its monotonic receive time, s.
+
+        Returns
+        -------
+        VehicleState or None
+            The new state (also in ``latest``); None when the message makes none, is
+            rejected, or its autopilot time is not new (module docstring).
         """
         mid: int = msg.get_msgId()
         if mid not in (MSG_ODOMETRY, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED) and (
@@ -279,41 +433,94 @@ class StateEstimator:
             if mid == MSG_ATTITUDE_QUATERNION:
                 q = _unit((msg.q1, msg.q2, msg.q3, msg.q4))
                 rates = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
-                if q is None or not _finite(*rates):
-                    self.rejected += 1
+                if q is None:
+                    self._reject(_quaternion_reason((msg.q1, msg.q2, msg.q3, msg.q4)))
+                elif not _finite(*rates):
+                    self._reject("nonfinite")
                 else:
-                    self._att = (t_rx_s, q, rates)
+                    self._att = (t_rx_s, int(msg.time_boot_ms) * 1000, q, rates)
             elif mid == MSG_HIGHRES_IMU:
-                g = (float(msg.xgyro), float(msg.ygyro), float(msg.zgyro))
-                if msg.fields_updated & _GYRO_BITS == _GYRO_BITS and _finite(*g):
-                    self._gyro = (t_rx_s, g)
+                if msg.fields_updated & _GYRO_BITS == _GYRO_BITS:
+                    g = (float(msg.xgyro), float(msg.ygyro), float(msg.zgyro))
+                    if _finite(*g):
+                        self._gyro = (t_rx_s, int(msg.time_usec), g)
+                    else:
+                        self._reject("nonfinite")
             else:
                 state = self._composite(msg, t_rx_s)
-        if state is not None:
-            self._check_reboot(state.time_boot_us)
-            self.latest = state
+        if state is None:
+            return None
+        # The clock rules; the first test is the common case.
+        d_ap_us = state.time_boot_us - self._base_us
+        d_rx_s = t_rx_s - self._base_rx_s
+        if self.lockstep and self._base_us >= 0 and d_ap_us >= 0:
+            self.repeats += d_ap_us == 0  # lockstep: the clocks are decoupled, repeats are
+        elif not (self._base_us >= 0 and _consistent(d_ap_us, d_rx_s)) and not self._new_base(
+            state.time_boot_us, t_rx_s, d_ap_us, d_rx_s
+        ):
+            return None
+        self._base_us = state.time_boot_us
+        self._base_rx_s = t_rx_s
+        self._heartbeat_gap = False
+        self._chain_len = 0
+        self.latest = state
         return state
 
-    def _check_reboot(self, boot_us: int) -> None:
-        if 0 <= boot_us + 1_000_000 < self._boot_us:
+    def _reject(self, reason: str) -> None:
+        self.rejected += 1
+        self.rejected_by_reason[reason] += 1
+
+    def _new_base(self, ap_us: int, t_rx_s: float, d_ap_us: int, d_rx_s: float) -> bool:
+        """A state off the time base: whether it starts a new one (else it is rejected)."""
+        if self._base_us < 0:
+            return True  # the first state (or the first after a reset)
+        if d_ap_us == 0:
+            self._reject("frozen_clock")
+            return False
+        tol = max(CLOCK_TOLERANCE_S, CLOCK_TOLERANCE_FRACTION * d_rx_s)
+        error_s = d_ap_us * 1e-6 - d_rx_s
+        behind = d_ap_us < 0 or error_s < -tol
+        if behind and self._heartbeat_gap and ap_us * 1e-6 <= d_rx_s + CLOCK_TOLERANCE_S:
             self.reboots += 1
             logger.warning(
-                "autopilot clock went back %.1f s: reboot", (self._boot_us - boot_us) / 1e6
+                "autopilot clock back by %.3f s after a heartbeat gap: reboot", -d_ap_us * 1e-6
             )
-        self._boot_us = boot_us
+            return True
+        # A candidate for a new base: extend the chain or start one.
+        if self._chain_len and _consistent(ap_us - self._chain_us, t_rx_s - self._chain_rx_s):
+            self._chain_len += 1
+        else:
+            self._chain_len = 1
+            self._chain_first_rx_s = t_rx_s
+        self._chain_us = ap_us
+        self._chain_rx_s = t_rx_s
+        if self._chain_len >= CLOCK_JUMP_STATES and t_rx_s > self._chain_first_rx_s:
+            self.clock_jumps += 1
+            logger.warning(
+                "autopilot clock jumped by %+.3f s against the receive clock: new time base "
+                "after %d consistent states",
+                error_s,
+                self._chain_len,
+            )
+            return True
+        self._reject("backward_clock" if d_ap_us < 0 else "late" if behind else "clock_jump")
+        return False
 
     def _odometry(self, msg: Any, t_rx_s: float) -> VehicleState | None:
         if msg.frame_id not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD) or (
             msg.child_frame_id not in (MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD)
         ):
-            self.rejected += 1
+            self._reject("bad_frame")
             return None
         q = _unit(msg.q)
         p = (float(msg.x), float(msg.y), float(msg.z))
         v = (float(msg.vx), float(msg.vy), float(msg.vz))
         w = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
-        if q is None or not _finite(*p, *v, *w):
-            self.rejected += 1
+        if q is None:
+            self._reject(_quaternion_reason(msg.q))
+            return None
+        if not _finite(*p, *v, *w):
+            self._reject("nonfinite")
             return None
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = rotate_body_to_ned(q, v)
@@ -323,16 +530,17 @@ class StateEstimator:
         p = (float(msg.x), float(msg.y), float(msg.z))
         v = (float(msg.vx), float(msg.vy), float(msg.vz))
         if not _finite(*p, *v):
-            self.rejected += 1
+            self._reject("nonfinite")
             return None
         if self._att is None:
             return None
-        t_att, q, rates = self._att
-        t_oldest = min(t_rx_s, t_att)
+        ap_us = int(msg.time_boot_ms) * 1000
+        t_att, att_us, q, rates = self._att
+        # A part is as old as its receive time, or as its autopilot time's lag behind the
+        # position's says (a part sent again unchanged ages), whichever is older.
+        t_oldest = min(t_rx_s, t_att, t_rx_s - (ap_us - att_us) * 1e-6)
         w = (rates[0], rates[1], rates[2])
         if self._gyro is not None and self._gyro[0] >= t_att:
-            w = self._gyro[1]
-            t_oldest = min(t_oldest, self._gyro[0])
-        return VehicleState(
-            t_oldest, int(msg.time_boot_ms) * 1000, p, v, q, euler_from_quaternion(*q), w
-        )
+            t_gyro, gyro_us, w = self._gyro
+            t_oldest = min(t_oldest, t_gyro, t_rx_s - (ap_us - gyro_us) * 1e-6)
+        return VehicleState(t_oldest, ap_us, p, v, q, euler_from_quaternion(*q), w)

@@ -79,6 +79,10 @@ def _from_tick_log(path: Path) -> RecordedTicks:
 
     log = read_tick_log(path)
     r = log.records
+    if log.gaps:  # replay goes on over them: the records around a damaged region are whole
+        logger.warning(
+            "%s: %d damaged region(s), %d bytes skipped", path, log.gaps, log.skipped_bytes
+        )
     if log.ignored_bytes:
         logger.warning("%s: %d bytes after the last valid record ignored", path, log.ignored_bytes)
     reference = r["reference"].astype(np.float64)
@@ -116,7 +120,9 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     p = model.params
     autopilot = (cfg.mavlink.autopilot_system_id, cfg.mavlink.autopilot_component_id)
     ours = (cfg.mavlink.autopilot_system_id, cfg.mavlink.component_id)
-    estimator = StateEstimator(cfg.mavlink.state_source)
+    # The daemon's estimator mode: lockstep takes repeated states (daemon.state), so a lockstep
+    # flight's .tlog replays only with it; the config or the tick log beside the .tlog says.
+    estimator = StateEstimator(cfg.mavlink.state_source, lockstep=_lockstep(path, cfg))
     # Per output tick: (time_usec s, unix s, state or None, pending requests, last heartbeat
     # unix s, u).
     raw: list[tuple[float, float, Any, list[Any], float, FloatArray]] = []
@@ -206,6 +212,22 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
         str(path), np.array(times), state, age, link, requests, u_rec, sent, synthetic,
         via_tlog=True,
     )  # fmt: skip
+
+
+def _lockstep(tlog: Path, cfg: Any) -> bool:
+    """Whether the daemon that wrote ``tlog`` ticked in lockstep: ``[loop] lockstep``, else the
+    header of the tick log next to it (``ihmpcd --lockstep`` is a flag, not in the config)."""
+    from daemon.recorder import read_tick_log_header
+
+    if cfg.loop.lockstep:
+        return True
+    found = find_one(tlog.parent, "*.ihtl")
+    if found is None:
+        return False
+    try:
+        return bool(read_tick_log_header(found).get("lockstep", False))
+    except (OSError, ValueError):
+        return False
 
 
 def _resolve(log: Path) -> tuple[Path, str]:
