@@ -6,15 +6,24 @@ The shipped files are package data of :mod:`configs`, found through :mod:`import
 under ``scenarios/`` (:func:`scenario_path`, :func:`scenario_names`).
 
 :func:`read_toml` is the one place a configuration file is read: a missing or unreadable file,
-one that is not UTF-8 and one that is not valid TOML each give one :class:`ConfigError`
-naming the file. What the tables mean is checked by their owners with :mod:`configs.schema`.
+a folder, one that is not UTF-8 and one that is not valid TOML each give one
+:class:`ConfigError` naming the file. What the tables mean is checked by their owners with
+:mod:`configs.schema`.
+
+:func:`writable_dir` and :func:`writable_file` check the folders and files that a
+configuration or a command line names for a program to write (log folders, reports) before it
+starts: each creates what is missing and really creates a file there, so that a problem is one
+message naming the path (``logs: cannot create: Permission denied``), not a traceback later.
+:func:`os_error_text` words an :class:`OSError` that still happens later the same way.
 """
 
 from __future__ import annotations
 
 import atexit
 import contextlib
+import errno
 import os
+import tempfile
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -24,6 +33,7 @@ from configs.schema import ConfigError
 
 __all__ = [
     "ConfigError",
+    "os_error_text",
     "package_file",
     "parse_toml",
     "read_text",
@@ -33,6 +43,8 @@ __all__ = [
     "scenario_path",
     "sitl_config_path",
     "vehicle_config_path",
+    "writable_dir",
+    "writable_file",
 ]
 
 VEHICLE_CONFIG_NAME = "flying_platform.toml"
@@ -68,22 +80,29 @@ def read_toml(
     Raises
     ------
     error
-        ``file: cannot read: ...``, ``file: not UTF-8 text: ...`` or ``file: invalid TOML: ...``.
+        ``file: cannot read: REASON`` (missing, a folder, permission denied: the system's
+        words), ``file: not UTF-8 text (byte 0xe9 at offset 12)`` or
+        ``file: invalid TOML: ...``.
     """
     return parse_toml(read_text(path, error=error), path, error=error)
 
 
 def read_text(path: str | os.PathLike[str], *, error: type[ValueError] = ConfigError) -> str:
-    """A configuration file's text (UTF-8, as TOML requires); ``error`` naming the file."""
+    """A configuration file's text (UTF-8, as TOML requires); ``error`` naming the file.
+
+    The messages are those of :func:`read_toml`; a non-UTF-8 file's names the first byte
+    that is not UTF-8 and its offset in the file (a hex editor's, from 0).
+    """
     name = os.fspath(path)
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
-        raise error(f"{name}: cannot read: {exc.strerror or exc}") from None
+        raise error(f"{name}: cannot read: {_reason(exc)}") from None
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise error(f"{name}: not UTF-8 text (TOML files are UTF-8): {exc}") from None
+        byte = data[exc.start]
+        raise error(f"{name}: not UTF-8 text (byte 0x{byte:02x} at offset {exc.start})") from None
 
 
 def require_table(
@@ -100,6 +119,97 @@ def require_table(
     if not isinstance(table, Mapping):
         raise error(f"{os.fspath(source)}: {name}: expected a table, got {table!r}")
     return table
+
+
+# ------------------------------------------------------------------------ written paths
+def _reason(exc: OSError) -> str:
+    """The system's words for ``exc`` (``Permission denied``), without errno or path."""
+    return exc.strerror or str(exc)
+
+
+def os_error_text(exc: OSError) -> str:
+    """``PATH: REASON`` for an :class:`OSError` (``PATH -> PATH2: REASON`` for a link or a
+    rename); the error's own text if it names no file."""
+    if exc.filename is None:
+        return str(exc)
+    name = os.fsdecode(exc.filename)
+    if exc.filename2 is not None:
+        name = f"{name} -> {os.fsdecode(exc.filename2)}"
+    return f"{name}: {_reason(exc)}"
+
+
+def writable_dir(path: str | os.PathLike[str], *, error: type[ValueError] = ConfigError) -> Path:
+    """Create the folder ``path`` (and its parents) if needed and check that files can be
+    created in it.
+
+    A real probe, not :func:`os.access` (which answers for the real user id and knows nothing
+    of read-only mounts or full quotas): a temporary file is created in the folder with
+    ``O_CREAT | O_EXCL`` and removed.
+
+    Returns
+    -------
+    Path
+        The folder, absolute (resolved against the current folder).
+
+    Raises
+    ------
+    error
+        ``path: cannot create: REASON`` (a missing folder that cannot be made, e.g. a parent
+        that is a file) or ``path: cannot write: REASON`` (not a folder, or no file can be
+        created in it), naming ``path`` as given.
+    """
+    problem = _folder_problem(Path(path))
+    if problem is not None:
+        raise error(f"{os.fspath(path)}: {problem[0]}: {problem[1]}")
+    return Path(path).absolute()
+
+
+def _folder_problem(folder: Path) -> tuple[str, str] | None:
+    """Create ``folder`` if needed and probe it; ``(what failed, the system's reason)`` or None."""
+    if folder.exists() and not folder.is_dir():
+        return "cannot write", os.strerror(errno.ENOTDIR)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return "cannot create", _reason(exc)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".ihmpc-probe-", dir=folder)  # O_CREAT | O_EXCL
+    except OSError as exc:
+        return "cannot write", _reason(exc)
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
+def writable_file(path: str | os.PathLike[str], *, error: type[ValueError] = ConfigError) -> Path:
+    """Check that the file ``path`` can be written: its folder is created if needed and probed
+    (:func:`writable_dir`); an existing file is opened for appending (and left unchanged).
+
+    Returns
+    -------
+    Path
+        The file, absolute.
+
+    Raises
+    ------
+    error
+        ``path: cannot write: REASON`` (a folder, a folder that cannot be made or written, a
+        read-only file).
+    """
+    name = os.fspath(path)
+    file = Path(path)
+    if file.is_dir():
+        raise error(f"{name}: cannot write: {os.strerror(errno.EISDIR)}")
+    problem = _folder_problem(file.parent)
+    if problem is not None:
+        raise error(f"{name}: cannot write: {problem[1]}")
+    if file.exists():
+        try:
+            with file.open("ab"):
+                pass
+        except OSError as exc:
+            raise error(f"{name}: cannot write: {_reason(exc)}") from None
+    return file.absolute()
 
 
 # ------------------------------------------------------------------------ shipped files

@@ -1,7 +1,10 @@
 """``ihmpcd`` / ``python -m daemon``: the command line.
 
-Exit status: 0 after a clean stop (SIGTERM, SIGINT), 2 for a configuration error, 1 for
-any other failure at start-up.
+Exit status: 0 after a clean stop (SIGTERM, SIGINT), 2 for a configuration error (a bad
+flag, an unreadable or invalid file, a log folder that cannot be created or written), 1 for
+any other failure at start-up. Each failure is one line on stderr naming the file, the key or
+the flag (``ihmpcd: flying_platform.toml (command line): recording.log_dir = /var/log/x:
+cannot create: Permission denied``), never a traceback.
 """
 
 from __future__ import annotations
@@ -13,22 +16,34 @@ import os
 import signal
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 # One BLAS thread: OpenBLAS's pool turns microsecond LAPACK calls into millisecond stalls on
 # busy cores (docs/performance.md). Must happen before numpy is imported (by daemon.config).
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+from configs import files
 from daemon.config import DaemonConfig, load_config
 from daemon.errors import ConfigError, DaemonError
 
 logger = logging.getLogger("daemon")
 
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_CONFIG = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line, as every other start-up error (``--help`` shows the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (flags override the config file)."""
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="ihmpcd",
         description="Companion-computer MPC daemon: state from the PX4 over serial MAVLink, "
         "infinite-horizon MPC every tick, actuator setpoints back.",
@@ -65,15 +80,38 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def configure(args: argparse.Namespace) -> DaemonConfig:
-    """Load the config and apply the flags."""
+    """Load the config, apply the flags and check the log folder (:func:`check_log_dir`)."""
     cfg = load_config(args.config)
-    return cfg.with_overrides(
+    cfg = cfg.with_overrides(
         link={"device": args.device, "baud": args.baud},
         recording={"log_dir": args.log_dir},
         loop={"lockstep": args.lockstep},
         output={"backend": args.output},
         can={"interface": args.can_interface, "channel": args.can_channel},
     )
+    source = f"{cfg.path} (command line)" if args.log_dir is not None else f"{cfg.path}"
+    check_log_dir(cfg, source=source)
+    return cfg
+
+
+def check_log_dir(cfg: DaemonConfig, *, source: str) -> None:
+    """Create ``[recording] log_dir`` if needed and probe it with a file, before anything starts.
+
+    A folder that cannot be created or written is a configuration error found now, not a
+    recorder's traceback once the link is up. Not checked with ``log_dir = ""`` (no recording).
+
+    Raises
+    ------
+    ConfigError
+        ``source: recording.log_dir = PATH: cannot create: REASON`` (or ``cannot write``).
+    """
+    log_dir = cfg.recording.log_dir
+    if not log_dir:
+        return
+    try:
+        files.writable_dir(log_dir, error=ConfigError)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: recording.log_dir = {exc}") from None
 
 
 async def _amain(cfg: DaemonConfig, controller: Any) -> None:
@@ -117,22 +155,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         cfg = configure(args)
-    except DaemonError as exc:
-        print(f"ihmpcd: {exc}", file=sys.stderr)
-        return 2
-    try:
         controller = load_controller(cfg)
     except DaemonError as exc:
         print(f"ihmpcd: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     if args.check_config:
         print(f"{cfg.path}: OK")
-        return 0
+        return EXIT_OK
     try:
         asyncio.run(_amain(cfg, controller))
     except KeyboardInterrupt:
-        return 0
-    return 0
+        return EXIT_OK
+    except (DaemonError, OSError) as exc:
+        # The recorder's files, opened when the daemon is built (the folder was probed, but a
+        # disk fills, a file is refused): one line, worded by the daemon (a RecorderError is
+        # both) or as PATH: REASON; the trace for debugging.
+        logger.debug("ihmpcd stopped at start-up", exc_info=True)
+        text = str(exc) if isinstance(exc, DaemonError) else files.os_error_text(exc)
+        print(f"ihmpcd: {text}", file=sys.stderr)
+        return EXIT_FAILURE
+    return EXIT_OK
 
 
 if __name__ == "__main__":

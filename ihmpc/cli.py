@@ -3,6 +3,10 @@
 ``ihmpc bench mpc``, the controller in a nominal linear simulation; ``ihmpc fly``, a loopback
 flight of ``ihmpcd`` against ``ihmpc-sitl``; ``ihmpc replay``, a recorded flight fed back through
 the controller; ``ihmpc plot``, a flight's figure. docs/flights.md describes the last three.
+
+A usage error, an unreadable or invalid file and a file or folder that cannot be written are
+each one line on stderr naming the flag, the file or the key, and exit status 2, found before
+anything runs; a flight that fails is exit status 1.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, NoReturn, TextIO
 
 if TYPE_CHECKING:
     from .fly import Progress
@@ -28,6 +32,36 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 __all__ = ["main"]
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line, as every other error here (``--help`` shows the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _UsageError(Exception):
+    """A bad flag or file found before anything runs: :func:`main` prints it, exit status 2."""
+
+
+def _output_path(target: str, flag: str) -> Path:
+    """The file ``target`` that ``flag`` names, checked (its folder created and probed) and
+    absolute, so that a flight or a replay does not run only to fail writing its result.
+
+    Raises
+    ------
+    _UsageError
+        ``FLAG PATH: cannot write: REASON``.
+    """
+    from configs.files import ConfigError, writable_file
+
+    try:
+        return writable_file(target)
+    except ConfigError as exc:
+        raise _UsageError(f"{flag} {exc}") from None
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -41,7 +75,7 @@ def _bench(args: argparse.Namespace) -> int:
         config = ControllerConfig.from_table(table, source=str(args.config))
     except ConfigError as exc:
         print(f"ihmpc bench: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     overrides = {
         k: v
         for k, v in (("backend", args.backend), ("max_iterations", args.max_iterations))
@@ -122,19 +156,49 @@ def _progress_printer(stream: TextIO) -> Callable[[Progress], None]:
     return show
 
 
-def _write_json(target: str, obj: object) -> None:
+def _write_json(target: Path | None, obj: object) -> None:
+    """Write ``obj`` as JSON to the file ``target`` (None: stdout)."""
     text = json.dumps(obj, indent=2) + "\n"
-    if target == "-":
+    if target is None:
         sys.stdout.write(text)
     else:
-        Path(target).write_text(text)
+        target.write_text(text)  # checked by _output_path: an OSError now is main's to word
+
+
+def _fly_paths(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path | None]:
+    """``--log-dir``, ``--json`` (unless ``-``) and ``--plot``, checked (created and probed)
+    and made absolute against this process's folder before the children start in theirs.
+
+    Raises
+    ------
+    _UsageError
+        ``--log-dir PATH: cannot create: REASON`` and the like; ``--plot`` without matplotlib.
+    """
+    from configs.files import ConfigError, writable_dir
+
+    log_dir = summary_json = plot = None
+    if args.log_dir is not None:
+        try:
+            log_dir = writable_dir(args.log_dir).resolve()
+        except ConfigError as exc:
+            raise _UsageError(f"--log-dir {exc}") from None
+    if args.json not in (None, "-"):
+        summary_json = _output_path(args.json, "--json")
+    if args.plot is not None:
+        plot = _output_path(args.plot, "--plot")
+        try:
+            from . import plot as _  # noqa: F401 (matplotlib is an extra: say so before flying)
+        except ImportError as exc:
+            message = f"--plot: {exc}; install the plot extra: pip install -e '.[plot]'"
+            raise _UsageError(message) from None
+    return log_dir, summary_json, plot
 
 
 def _fly(args: argparse.Namespace) -> int:
     import tempfile
 
     from .flightlog import load_flight
-    from .fly import FlightError, FlightSpec, fly
+    from .fly import FlightError, FlightSpec, check_spec, fly
     from .metrics import format_summary, summarize
 
     spec = FlightSpec(
@@ -146,43 +210,57 @@ def _fly(args: argparse.Namespace) -> int:
         engage_timeout_s=args.engage_timeout,
         tick_on_state=True if args.tick_on_state else None,
         output=args.output,
+        signing=args.signing,
     )
+    try:  # the files before the banner, as given: a bad one is one line
+        check_spec(spec)
+    except FlightError as exc:
+        raise _UsageError(str(exc)) from None
+    kept_log_dir, summary_json, plot = _fly_paths(args)
+    spec = dataclasses.replace(spec, config=spec.config.resolve())
     with contextlib.ExitStack() as stack:
-        if args.log_dir is None:
+        if kept_log_dir is None:
             log_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ihmpc-")))
         else:
-            log_dir = Path(args.log_dir)
+            log_dir = kept_log_dir
         clock = "lockstep" if args.lockstep else "real time"
+        signed = ", signed" if args.signing else ""
         print(
-            f"ihmpc fly: {args.scenario} ({clock}, output {args.output}), logs in {log_dir}",
+            f"ihmpc fly: {args.scenario} ({clock}, output {args.output}{signed}), logs in"
+            f" {log_dir}",
             file=sys.stderr,
         )
         show = _progress_printer(sys.stderr)
         try:
             result = fly(spec, log_dir, progress=show)
         except FlightError as exc:
-            print(f"\nihmpc fly: {exc}", file=sys.stderr)
-            return 1
+            failure: FlightError | None = exc
+        else:
+            failure = None
         finally:
-            if sys.stderr.isatty():
+            if sys.stderr.isatty():  # end the progress line
                 sys.stderr.write("\n")
+        if failure is not None:
+            print(f"ihmpc fly: {failure}", file=sys.stderr)
+            return 1
         summary = summarize(load_flight(log_dir))
         out = sys.stderr if args.json == "-" else sys.stdout
         print(f"flown in {result.wall_s:.1f} s of wall time", file=out)
         print(format_summary(summary), file=out)
-        if args.json:
-            _write_json(args.json, summary.to_json())
-        if args.plot:
+        if args.json is not None:
+            _write_json(summary_json, summary.to_json())
+        if plot is not None:
             from .plot import plot_flight
 
-            plot_flight(log_dir, Path(args.plot))
-            print(f"plot: {args.plot}", file=out)
+            plot_flight(log_dir, plot)
+            print(f"plot: {plot}", file=out)
     return 0
 
 
 def _replay(args: argparse.Namespace) -> int:
     from .replay import ReplayError, format_report, replay
 
+    report_json = _output_path(args.json, "--json") if args.json not in (None, "-") else None
     try:
         report = replay(
             Path(args.log),
@@ -193,10 +271,10 @@ def _replay(args: argparse.Namespace) -> int:
         )
     except (ReplayError, FileNotFoundError, ValueError) as exc:
         print(f"ihmpc replay: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     print(format_report(report))
-    if args.json:
-        _write_json(args.json, report.to_json())
+    if args.json is not None:
+        _write_json(report_json, report.to_json())
     return 0 if report.ok else 1
 
 
@@ -207,12 +285,13 @@ def _plot(args: argparse.Namespace) -> int:
         print(
             f"ihmpc plot: {exc}; install the plot extra: pip install -e '.[plot]'", file=sys.stderr
         )
-        return 2
+        return EXIT_USAGE
+    output = _output_path(args.output, "-o")
     try:
-        plot_flight(Path(args.log_dir), Path(args.output))
+        plot_flight(Path(args.log_dir), output)
     except (FileNotFoundError, ValueError) as exc:
         print(f"ihmpc plot: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     print(args.output)
     return 0
 
@@ -225,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     default_config = str(vehicle_config_path())  # the shipped file, wherever installed
 
-    parser = argparse.ArgumentParser(prog="ihmpc", description=__doc__)
+    parser = _Parser(prog="ihmpc", description=__doc__)
     parser.add_argument("--log-level", default="WARNING")
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="benchmarks")
@@ -283,6 +362,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="the daemon ticks on each state message (its --lockstep) even in real time",
     )
+    fly.add_argument(
+        "--signing",
+        action="store_true",
+        help="MAVLink 2 signing on the link (a fresh key; the SITL signs with pymavlink's code)",
+    )
     fly.set_defaults(func=_fly)
 
     replay = sub.add_parser(
@@ -311,12 +395,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     plot.set_defaults(func=_plot)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    from configs.files import os_error_text
+
+    command = f"ihmpc {args.command}"
     try:
         result: int = args.func(args)
+    except _UsageError as exc:
+        print(f"{command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except BrokenPipeError:  # `ihmpc bench mpc | head`: the reader left; not an error of ours
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout
         return 0
+    except OSError as exc:  # a file checked before, but gone or full since: one line too
+        logging.getLogger(__name__).debug("%s stopped by an OSError", command, exc_info=True)
+        print(f"{command}: {os_error_text(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:  # Ctrl-C: a flight has stopped its children (ihmpc.fly)
+        print(f"\n{command}: interrupted", file=sys.stderr)
+        return 130
     return result
 
 

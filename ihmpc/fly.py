@@ -21,7 +21,13 @@ Both children run in their own sessions, so a Ctrl-C reaches only ``ihmpc``, whi
 them in order (SIGTERM, then SIGKILL after a grace period). Nothing outlives the flight.
 They run in the private temporary folder, with the folder this package was imported from
 (:data:`ROOT`: a checkout, or site-packages of an installed wheel) first on ``PYTHONPATH``, and
-take every file as an absolute path: ``ihmpc fly`` works from any folder.
+take every file as an absolute path (resolved here, against the caller's folder): ``ihmpc fly``
+works from any folder, and neither child writes anywhere but the log folder.
+
+Before anything starts, :func:`check_spec` checks what can be checked (the scenario, the
+configuration file and its tables, as both programs will) and :func:`fly` creates and probes the
+log folder, so that a bad file or folder is one :class:`FlightError` line, not a child's exit
+status and log tail.
 
 Length: the two processes' lifecycle (start, engage, progress, stop, exit statuses) is one
 sequence; split, its error paths would be harder to follow.
@@ -47,7 +53,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
-from configs.files import ConfigError, read_toml, vehicle_config_path
+from configs.files import ConfigError, read_toml, vehicle_config_path, writable_dir
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +62,7 @@ __all__ = [
     "FlightResult",
     "FlightSpec",
     "Progress",
+    "check_spec",
     "derive_daemon_config",
     "fly",
     "write_toml",
@@ -94,6 +101,7 @@ class FlightSpec:
     config : Path
         Vehicle and daemon TOML (``[vehicle]``, ``[controller]``, the daemon's tables);
         default the shipped ``flying_platform.toml`` (:func:`configs.files.vehicle_config_path`).
+        A relative path is resolved against the current directory.
     engage_timeout_s : float
         Sim time by which OFFBOARD must have engaged, s.
     sitl_args : tuple of str
@@ -106,6 +114,9 @@ class FlightSpec:
         The daemon's actuator output: ``"mavlink"`` (SET_ACTUATOR_CONTROL_TARGET to the
         emulated PX4) or ``"can"`` (DroneCAN: the SITL's ``--can-link`` slcan pty, the daemon's
         ``--output can --can-interface slcan --can-channel``; docs/can.md).
+    signing : bool
+        MAVLink 2 signing on the link: a fresh key (``mavlink.key`` in the log folder, mode
+        0600) for the SITL's ``--signing-key`` and the daemon's ``[mavlink] signing_key_file``.
     """
 
     scenario: str
@@ -117,6 +128,7 @@ class FlightSpec:
     sitl_args: tuple[str, ...] = ()
     tick_on_state: bool | None = None
     output: str = "mavlink"
+    signing: bool = False
 
 
 @dataclass(frozen=True)
@@ -202,15 +214,28 @@ def write_toml(document: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def derive_daemon_config(config: Path, out: Path) -> Path:
+def derive_daemon_config(config: Path, out: Path, *, signing_key: Path | None = None) -> Path:
     """The vehicle config with ``[offboard] enable = true``, written to ``out``.
 
     The daemon then streams setpoints and asks the (emulated) PX4 for OFFBOARD; it does not
-    arm (the SITL starts armed). Everything else is the file as given.
+    arm (the SITL starts armed). With ``signing_key``, ``[mavlink] signing_key_file`` is that
+    file. Everything else is the file as given.
     """
     document = read_toml(config)
     document.setdefault("offboard", {})["enable"] = True
+    if signing_key is not None:
+        document.setdefault("mavlink", {})["signing_key_file"] = str(signing_key)
     return write_toml(document, out)
+
+
+def write_signing_key(path: Path) -> Path:
+    """A fresh random 32-byte key as 64 hex digits, in a file only its owner can read."""
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(os.urandom(32).hex() + "\n")
+    return path
 
 
 # ------------------------------------------------------------------------------- processes
@@ -314,6 +339,40 @@ def _child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
 
 
+def check_spec(spec: FlightSpec) -> float:
+    """Check a flight before flying it; the scenario time to fly, s.
+
+    The scenario (a name, or a file read and validated), the output, the duration, and the
+    configuration file: read, its daemon tables validated as ``ihmpcd`` will
+    (:func:`daemon.config.load_config`) and its ``[vehicle]`` and ``[controller]`` as
+    ``ihmpcd`` and ``ihmpc-sitl`` will (:func:`configs.vehicle.parse_vehicle`).
+
+    Raises
+    ------
+    FlightError
+        One line naming the file and the key (``my.toml: recording.flush_period_s: ...``).
+    """
+    from configs.vehicle import parse_vehicle
+    from daemon.config import load_config
+    from sitl.scenario_file import ScenarioError, resolve_scenario
+
+    try:
+        scenario = resolve_scenario(spec.scenario)
+    except ScenarioError as exc:
+        raise FlightError(str(exc)) from None
+    if spec.output not in OUTPUTS:
+        raise FlightError(f"output {spec.output!r}: not one of {', '.join(OUTPUTS)}")
+    duration = spec.duration_s if spec.duration_s is not None else scenario.duration_s
+    if not duration > 0:
+        raise FlightError(f"duration {duration!r} s: must be > 0")
+    try:
+        cfg = load_config(spec.config)
+        parse_vehicle({"vehicle": cfg.vehicle, "controller": cfg.controller}, source=cfg.path)
+    except ValueError as exc:  # daemon.errors.ConfigError, configs.schema.ConfigError
+        raise FlightError(str(exc)) from None
+    return duration
+
+
 def fly(
     spec: FlightSpec,
     log_dir: Path,
@@ -328,8 +387,9 @@ def fly(
     spec : FlightSpec
         What to fly.
     log_dir : Path
-        Folder for both programs' logs (created): the daemon's ``*.ihtl`` and ``*.tlog``, the
-        SITL's ``truth.csv`` and ``events.csv``, their stderr (``sitl.log``, ``ihmpcd.log``),
+        Folder for both programs' logs (created and probed; a relative path is resolved against
+        the current directory): the daemon's ``*.ihtl`` and ``*.tlog``, the SITL's
+        ``truth.csv`` and ``events.csv``, their stderr (``sitl.log``, ``ihmpcd.log``),
         ``ihmpcd.toml`` and ``flight.json``.
     progress : callable, optional
         Called about four times a second of wall time with the latest :class:`Progress`.
@@ -339,25 +399,21 @@ def fly(
     Raises
     ------
     FlightError
-        A program failed to start or exited early, OFFBOARD did not engage, or a timeout.
+        A bad spec (:func:`check_spec`), a log folder that cannot be created or written, a
+        program that failed to start or exited early, OFFBOARD not engaged, or a timeout.
     """
-    from sitl.scenario_file import ScenarioError, resolve_scenario
-
+    duration = check_spec(spec)
     try:
-        scenario = resolve_scenario(spec.scenario)
-    except ScenarioError as exc:
-        raise FlightError(str(exc)) from None
-    if spec.output not in OUTPUTS:
-        raise FlightError(f"output {spec.output!r}: not one of {', '.join(OUTPUTS)}")
-    duration = spec.duration_s if spec.duration_s is not None else scenario.duration_s
-    if not duration > 0:
-        raise FlightError("duration must be > 0 s")
-    log_dir = log_dir.resolve()  # both programs run in a private folder, not in ours
-    log_dir.mkdir(parents=True, exist_ok=True)
+        # Both programs run in a private folder, not in ours: every path they get is absolute.
+        log_dir = writable_dir(log_dir).resolve()
+    except ConfigError as exc:
+        raise FlightError(f"log folder {exc}") from None
+    config = spec.config.resolve()
     for stale in (*log_dir.glob("*.ihtl"), *log_dir.glob("*.tlog"), *log_dir.glob("ihmpcd-*.log")):
         stale.unlink()  # one flight per folder: the readers take the only tick log
+    key = write_signing_key(log_dir / "mavlink.key") if spec.signing else None
     try:
-        daemon_cfg = derive_daemon_config(spec.config, log_dir / DAEMON_CONFIG_NAME)
+        daemon_cfg = derive_daemon_config(config, log_dir / DAEMON_CONFIG_NAME, signing_key=key)
     except ConfigError as exc:
         raise FlightError(str(exc)) from None
     link_dir = Path(tempfile.mkdtemp(prefix="ihmpc-fly-"))
@@ -370,7 +426,7 @@ def fly(
         else ["--output", "can", "--can-interface", "slcan", "--can-channel", str(can_link)]
     )
     sitl_cmd = [
-        python, "-m", "sitl", "--link", str(link), "--config", str(spec.config.resolve()),
+        python, "-m", "sitl", "--link", str(link), "--config", str(config),
         "--scenario", _sitl_scenario(spec.scenario), "--duration", repr(duration),
         "--seed", str(spec.seed), "--log-dir", str(log_dir),
         # Real time: the SITL's own --engage-timeout restarts its real-time clock anchor once
@@ -380,6 +436,7 @@ def fly(
         *(["--engage-timeout", repr(spec.engage_timeout_s), "--lockstep"] if spec.lockstep
           else []),
         *can_sitl,
+        *([] if key is None else ["--signing-key", str(key)]),
         *spec.sitl_args,
     ]  # fmt: skip
     daemon_cmd = [
@@ -390,7 +447,7 @@ def fly(
     ]  # fmt: skip
     meta: dict[str, Any] = {
         **asdict(spec),
-        "config": str(spec.config),
+        "config": str(config),
         "duration_s": duration,
         "sitl_command": sitl_cmd,
         "daemon_command": daemon_cmd,

@@ -25,6 +25,7 @@ from configs import files
 from configs.vehicle import load_vehicle_params
 from mpc.models.flying_platform import FlyingPlatform
 from sitl.clock import LockstepRunner, RealTimeRunner
+from sitl.codec import read_signing_key
 from sitl.config import SitlConfig
 from sitl.link import LinkStats, PtyLink
 from sitl.scenario_file import resolve_scenario, scenario_choices
@@ -74,6 +75,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="also emulate a DroneCAN bus behind an slcan adapter on a second pty (docs/can.md)",
     )
+    parser.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="sign and check MAVLink 2 with this 32-byte key (raw or hex; pymavlink's signing)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -100,9 +108,16 @@ def main(argv: list[str] | None = None) -> int:
         scenario = resolve_scenario(args.scenario)
         if args.duration is not None:
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
+        key = None if args.signing_key is None else read_signing_key(args.signing_key)
     except (OSError, ValueError, KeyError) as exc:
         print(f"ihmpc-sitl: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.log_dir is not None:  # created and probed before anything starts
+        try:
+            files.writable_dir(args.log_dir)
+        except files.ConfigError as exc:
+            print(f"ihmpc-sitl: --log-dir {exc}", file=sys.stderr)
+            return EXIT_USAGE
 
     stop = False
 
@@ -114,7 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
 
-    log = TruthLog(args.log_dir) if args.log_dir is not None else None
+    try:
+        log = TruthLog(args.log_dir) if args.log_dir is not None else None
+    except OSError as exc:
+        print(f"ihmpc-sitl: --log-dir {files.os_error_text(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     can_bus = None
     if args.can_link is not None:
         # Imported only for a CAN link: the dronecan package costs ~0.2 s to load.
@@ -134,11 +153,14 @@ def main(argv: list[str] | None = None) -> int:
         lockstep=args.lockstep,
         log=log,
         can=can_bus,
+        signing_key=key,
     )
     try:
         link = PtyLink(args.link, stats=sim.link_stats)
     except OSError as exc:
-        print(f"ihmpc-sitl: {exc}", file=sys.stderr)
+        print(
+            f"ihmpc-sitl: --link {args.link}: cannot create: {exc.strerror or exc}", file=sys.stderr
+        )
         return EXIT_USAGE
     can_link = None
     if args.can_link is not None:
@@ -146,12 +168,16 @@ def main(argv: list[str] | None = None) -> int:
             can_link = PtyLink(args.can_link, stats=LinkStats())
         except OSError as exc:
             link.close()
-            print(f"ihmpc-sitl: {exc}", file=sys.stderr)
+            print(
+                f"ihmpc-sitl: --can-link {args.can_link}: cannot create: {exc.strerror or exc}",
+                file=sys.stderr,
+            )
             return EXIT_USAGE
     clock = "lockstep" if args.lockstep else "realtime"
     print(
         f"ihmpc-sitl: link {link.link_path} -> {link.slave_name} "
-        f"({cfg.link.baud} baud, {clock}, scenario {scenario.name}, start {args.start})",
+        f"({cfg.link.baud} baud, {clock}, scenario {scenario.name}, start {args.start}"
+        f"{', signed' if key is not None else ''})",
         flush=True,
     )
     runner_cls = LockstepRunner if args.lockstep else RealTimeRunner

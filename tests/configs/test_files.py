@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import re
 import subprocess
 import sys
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -29,8 +33,14 @@ def test_read_errors_name_the_file(tmp_path: Path) -> None:
         files.read_toml(tmp_path / "nope.toml")
     latin1 = tmp_path / "latin1.toml"
     latin1.write_bytes("name = 'caf\u00e9'\n".encode("latin-1"))
-    with pytest.raises(ConfigError, match=r"latin1\.toml: not UTF-8 text \(TOML files are UTF-8\)"):
+    with pytest.raises(
+        ConfigError, match=r"latin1\.toml: not UTF-8 text \(byte 0xe9 at offset 11\)$"
+    ):
         files.read_toml(latin1)
+    with pytest.raises(
+        ConfigError, match=rf"^{re.escape(str(tmp_path))}: cannot read: Is a directory$"
+    ):
+        files.read_toml(tmp_path)
     bad = tmp_path / "bad.toml"
     bad.write_text("[link\n")
     with pytest.raises(ConfigError, match=r"bad\.toml: invalid TOML: "):
@@ -43,6 +53,88 @@ def test_read_errors_name_the_file(tmp_path: Path) -> None:
 
     with pytest.raises(MyError):
         files.read_toml(bad, error=MyError)
+
+
+def test_unreadable_file_is_named_with_the_systems_reason(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "secret.toml"
+    path.write_text("x = 1\n")
+    if os.geteuid() != 0:  # root reads a mode-000 file: the real case for everyone else
+        path.chmod(0)
+        with pytest.raises(ConfigError, match=r"secret\.toml: cannot read: Permission denied$"):
+            files.read_toml(path)
+
+    def denied(self: Path) -> bytes:
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
+
+    monkeypatch.setattr(Path, "read_bytes", denied)
+    with pytest.raises(ConfigError, match=r"^.*secret\.toml: cannot read: Permission denied$"):
+        files.read_toml(path)
+
+
+def test_writable_dir_creates_and_probes(tmp_path: Path) -> None:
+    nested = tmp_path / "a" / "b"
+    assert files.writable_dir(nested) == nested and nested.is_dir()
+    assert list(nested.iterdir()) == []  # the probe file is gone
+    assert files.writable_dir(nested) == nested  # an existing folder is fine
+    a_file = tmp_path / "f.txt"
+    a_file.write_text("")
+    with pytest.raises(ConfigError, match=r"f\.txt: cannot write: Not a directory$"):
+        files.writable_dir(a_file)
+    with pytest.raises(ConfigError, match=r"f\.txt/logs: cannot create: Not a directory$"):
+        files.writable_dir(a_file / "logs")
+
+    class MyError(ValueError):
+        pass
+
+    with pytest.raises(MyError):
+        files.writable_dir(a_file, error=MyError)
+
+
+def test_writable_dir_probe_failure_is_cannot_write(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A folder that exists but takes no file (read-only mount, quota, mode): the probe's error.
+    def refuse(**kwargs: object) -> tuple[int, str]:
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    with pytest.raises(ConfigError, match=r"^.*: cannot write: Permission denied$"):
+        files.writable_dir(tmp_path)
+    with pytest.raises(ConfigError, match=r"out\.json: cannot write: Permission denied$"):
+        files.writable_file(tmp_path / "out.json")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes in a mode-555 folder")
+def test_writable_dir_refuses_a_read_only_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "ro"
+    folder.mkdir(mode=0o555)
+    with pytest.raises(ConfigError, match=r"ro: cannot write: Permission denied$"):
+        files.writable_dir(folder)
+    with pytest.raises(ConfigError, match=r"ro/sub: cannot create: Permission denied$"):
+        files.writable_dir(folder / "sub")
+
+
+def test_writable_file(tmp_path: Path) -> None:
+    out = tmp_path / "new" / "s.json"
+    assert files.writable_file(out) == out and out.parent.is_dir() and not out.exists()
+    out.write_text("kept")
+    assert files.writable_file(out) == out and out.read_text() == "kept"  # left unchanged
+    with pytest.raises(ConfigError, match=r"new: cannot write: Is a directory$"):
+        files.writable_file(out.parent)
+    with pytest.raises(ConfigError, match=r"s\.json/x\.png: cannot write: Not a directory$"):
+        files.writable_file(out / "x.png")
+
+
+def test_os_error_text() -> None:
+    assert files.os_error_text(FileNotFoundError(2, "No such file or directory", "a")) == (
+        "a: No such file or directory"
+    )
+    assert files.os_error_text(OSError(20, "Not a directory", "/dev/pts/0", None, "x/y")) == (
+        "/dev/pts/0 -> x/y: Not a directory"
+    )
+    assert files.os_error_text(OSError("no pty")) == "no pty"
 
 
 def test_shipped_files_are_the_package_data() -> None:

@@ -30,7 +30,8 @@ def test_bad_scenario_is_a_usage_error(
     with pytest.raises(SystemExit) as info:
         main(["fly", "--scenario", scenario])
     assert info.value.code == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and len(err.splitlines()) == 1  # one line, no usage block
 
 
 def test_invalid_file_is_refused_before_flying(

@@ -156,6 +156,31 @@ def test_sitl_refuses_bad_config_and_flags_with_exit_2(tmp_path: Path) -> None:
     assert f"ihmpc-sitl: {vehicle}: vehicle." in proc.stderr and "missing (required)" in proc.stderr
 
 
+def test_sitl_checks_its_log_dir_and_link_before_starting(tmp_path: Path) -> None:
+    # One line naming the flag and the path, exit 2, nothing started (no link, no traceback).
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    for log_dir, reason in (
+        (a_file, "cannot write: Not a directory"),
+        (a_file / "logs", "cannot create: Not a directory"),
+    ):
+        proc = run_sitl(tmp_path, "--log-dir", str(log_dir))
+        assert proc.returncode == 2
+        assert "Traceback" not in proc.stderr
+        assert proc.stderr.splitlines() == [f"ihmpc-sitl: --log-dir {log_dir}: {reason}"]
+        assert not (tmp_path / "tty").exists()
+    proc = subprocess.run(
+        [sys.executable, "-m", "sitl", "--link", str(a_file / "tty")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.splitlines()[-1] == (
+        f"ihmpc-sitl: --link {a_file / 'tty'}: cannot create: Not a directory"
+    )
+
+
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text(encoding="utf-8"))
     out: set[str] = set()
