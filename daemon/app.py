@@ -13,7 +13,16 @@
   OFFBOARD/arm handshake, only with ``[offboard] enable``);
 * ``recorder``: hands buffered records to the writer thread;
 * ``status``: STATUS= for systemd and a periodic log line;
+* ``report``: once a second, what was refused since the last report (frames failing the signing
+  policy, set-points from untrusted sources, rejected states), one log line and one STATUSTEXT;
 * ``can-bus``, ``can``: only with ``[output] backend = "can"`` (:mod:`daemon.can.backend`).
+
+Stopping (:meth:`Daemon.stop`, SIGTERM/SIGINT): the output stops (the setpoint stream ends, a
+CAN output sends its stop commands), one last STATUSTEXT, every task is cancelled and awaited for
+at most :data:`STOP_TIMEOUT_S`, what is still queued on the link is written for at most
+:data:`DRAIN_TIMEOUT_S`, then the link, the output and the recorder close (the tick log, .tlog
+and candump log flushed). The .tlog records a sent frame when the link has written it, so it
+holds exactly what went out.
 """
 
 from __future__ import annotations
@@ -36,10 +45,41 @@ from daemon.notify import Notifier
 from daemon.output import MavlinkOutput, Output
 from daemon.recorder import STATUS_CODES, Recorder
 from daemon.scheduler import LockstepTicker, make_ticker
+from daemon.signing import Signing, load_key
+from daemon.state import StateEstimator
 from daemon.supervisor import Mode, Plausibility, Supervisor
 from daemon.transport import SerialTransport
 
 logger = logging.getLogger(__name__)
+
+#: Longest wait for the tasks to end once cancelled, s.
+STOP_TIMEOUT_S = 1.0
+#: Longest wait for the link's write queue to empty at a stop, s.
+DRAIN_TIMEOUT_S = 0.2
+#: Period of the refusal report, s.
+REPORT_PERIOD_S = 1.0
+
+
+def signing_from_config(cfg: DaemonConfig) -> Signing | None:
+    """The signing state of ``[mavlink] signing_key_file`` (relative to the config file's
+    folder), or None when it is empty.
+
+    Raises
+    ------
+    ConfigError
+        The key file is unreadable, too open (mode) or malformed.
+    """
+    name = cfg.mavlink.signing_key_file
+    if not name:
+        return None
+    path = Path(name).expanduser()
+    if not path.is_absolute():
+        path = Path(cfg.path).parent / path
+    return Signing(
+        load_key(path),
+        link_id=cfg.mavlink.signing_link_id,
+        accept_unsigned=cfg.mavlink.accept_unsigned_ids(),
+    )
 
 
 class Daemon:
@@ -102,6 +142,7 @@ class Daemon:
             backoff_initial_s=cfg.link.reconnect_initial_s,
             backoff_max_s=cfg.link.reconnect_max_s,
             max_queued_bytes=cfg.link.write_queue_bytes,
+            on_written=lambda frame: self.mavlink.frame_written(frame),
         )
         ticker = self.ticker
         self.mavlink = MavlinkRole(
@@ -116,6 +157,9 @@ class Daemon:
             supervisor_active=lambda: self.supervisor.mode is Mode.ACTIVE,
             streaming_since_s=lambda: self.loop.streaming_since_s,
             clock=clock,
+            signing=signing_from_config(cfg),
+            # Lockstep: the simulator's clock is decoupled from ours (daemon.state).
+            estimator=StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep),
         )
         self.estimator = self.mavlink.estimator
         self.supervisor = Supervisor.from_config(cfg.supervisor)
@@ -175,6 +219,7 @@ class Daemon:
             ("timesync", role.timesync_loop),
             ("recorder", self._recorder_loop),
             ("status", self._status_loop),
+            ("report", self._report_loop),
         ]
         if self.can is not None:
             stem = (self.recorder.tick_path or self.recorder.tlog_path or Path("ihmpcd")).stem
@@ -192,8 +237,8 @@ class Daemon:
             loops.append(("offboard", role.offboard_loop))
         try:
             async with asyncio.TaskGroup() as tg:
-                tasks = [tg.create_task(self.transport.run(), name="transport")]
-                tasks += [tg.create_task(self._guard(body), name=name) for name, body in loops]
+                link_task = tg.create_task(self.transport.run(), name="transport")
+                tasks = [tg.create_task(self._guard(body), name=name) for name, body in loops]
                 await self._stop.wait()
                 logger.info("stopping: setpoint stream ends now")
                 self.output.stop()
@@ -201,7 +246,17 @@ class Daemon:
                 role.send_statustext(5, "ihmpcd: stopping")
                 for t in tasks:
                     t.cancel()
+                _, late = await asyncio.wait(tasks, timeout=STOP_TIMEOUT_S)
+                if late:
+                    logger.error(
+                        "stopping: tasks %s did not end within %.1f s",
+                        ", ".join(sorted(t.get_name() for t in late)),
+                        STOP_TIMEOUT_S,
+                    )
+                if not await self.transport.drain(DRAIN_TIMEOUT_S):
+                    logger.warning("stopping: link write queue not drained; rest dropped")
                 self.transport.close()
+                link_task.cancel()
         finally:
             self.transport.close()
             self.output.close()
@@ -244,9 +299,46 @@ class Daemon:
         )
 
     async def _recorder_loop(self) -> None:
+        """Hand records to the writer; a write failure and its end each get one STATUSTEXT."""
         while True:
             await asyncio.sleep(self.cfg.recording.flush_period_s)
             self.recorder.flush()
+            for ev in self.recorder.poll_events():
+                self.mavlink.send_statustext(3 if ev.failing else 5, "ihmpcd: " + ev.text)
+
+    async def _report_loop(self) -> None:
+        """Once a second: what was refused since the last report, one line and one STATUSTEXT."""
+        role = self.mavlink
+        last_refused = (0, 0, 0)
+        last_untrusted = 0
+        while True:
+            await asyncio.sleep(REPORT_PERIOD_S)
+            parts: list[str] = []
+            short: list[str] = []
+            if role.signing is not None:
+                c = role.signing.counters
+                now = (c.unsigned, c.bad_signature, c.replayed)
+                d = [a - b for a, b in zip(now, last_refused, strict=True)]
+                last_refused = now
+                if any(d):
+                    parts.append(
+                        f"frames refused: {d[0]} unsigned, {d[1]} bad signature, {d[2]} replayed"
+                    )
+                    short.append(f"{sum(d)} unsigned/forged")
+            n = role.untrusted_setpoints - last_untrusted
+            last_untrusted = role.untrusted_setpoints
+            if n:
+                src = role.last_untrusted_source or (0, 0)
+                parts.append(f"{n} set-points from untrusted sources (last {src[0]}/{src[1]})")
+                short.append(f"{n} untrusted setpoints")
+            rejected = self.estimator.take_rejections()
+            if rejected:
+                what = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()))
+                parts.append(f"states rejected: {what}")
+                short.append(f"{sum(rejected.values())} bad states")
+            if parts:
+                logger.warning("in the last %.0f s: %s", REPORT_PERIOD_S, "; ".join(parts))
+                role.send_statustext(4, "ihmpcd refused " + ", ".join(short))
 
     def status_line(self) -> str:
         """One-line summary for STATUS= and the log (the last status period)."""
@@ -256,12 +348,33 @@ class Daemon:
             f" missed {self.ticker.missed_total} rtt {self.mavlink.rtt_s * 1e3:.1f} ms"
             f" crc {c.crc_errors} garbage {c.garbage_bytes}"
             f" reconnects {max(0, self.transport.counters.connects - 1)}"
+            f" untrusted {self.mavlink.untrusted_setpoints}"
+            + self._signing_figures()
+            + self._recording_figures()
+        )
+
+    def _recording_figures(self) -> str:
+        h = self.recorder.health()
+        if not (h.failing or h.write_errors):
+            return ""
+        flag = " RECORDING FAILING" if h.failing else " recording"
+        return f"{flag} (errors {h.write_errors}, records lost {h.records_lost}: {h.last_error})"
+
+    def _signing_figures(self) -> str:
+        sig = self.mavlink.signing
+        if sig is None:
+            return ""
+        c = sig.counters
+        return (
+            f" signed {c.signed} unsigned_ok {c.unsigned_accepted} refused {c.unsigned}"
+            f"/{c.bad_signature}/{c.replayed} (unsigned/bad/replayed)"
         )
 
     def summary(self) -> str:
         """Totals since start (logged at exit)."""
         c = self.mavlink.counters
         t = self.transport.counters
+        rec = self.recorder.health()
         return (
             f"ticks {self.ticker.ticks} missed {self.ticker.missed_total}"
             f" setpoints {self.loop.setpoints_sent} transitions {len(self.loop.transitions)}"
@@ -270,7 +383,14 @@ class Daemon:
             f" controller_errors {self.core.controller_errors} tick_errors {self.loop.tick_errors}"
             f" nonfinite_inputs {self.actuators.nonfinite_inputs}"
             f" clamped {self.actuators.clamped_controls} rtt {self.mavlink.rtt_s * 1e3:.2f} ms"
-            f" recorder_overruns {self.recorder.overruns}" + (" " + self.output.summary()).rstrip()
+            f" recorder_overruns {self.recorder.overruns}"
+            f" records_written {rec.records_written} records_lost {rec.records_lost}"
+            f" frames_lost {rec.frames_lost} write_errors {rec.write_errors}"
+            + (f" ({rec.last_error})" if rec.write_errors else "")
+            + f" untrusted_setpoints {self.mavlink.untrusted_setpoints}"
+            f" states_rejected {self.estimator.rejected}"
+            + self._signing_figures()
+            + (" " + self.output.summary()).rstrip()
         )
 
     async def _status_loop(self) -> None:

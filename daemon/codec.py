@@ -9,6 +9,10 @@ inside the bogus length of a corrupt or truncated one is still found. pymavlink 
 drop the whole bogus length (up to 280 bytes, almost three ticks of state at 100 Hz).
 
 Partial input is not an error: bytes are buffered until a frame is complete.
+
+With a :class:`daemon.signing.Signing` the codec signs every frame it encodes and hands out only
+the CRC-valid frames the signing policy accepts (validly signed and fresh, or of a message id
+allowed unsigned); the others are counted there (:attr:`MavlinkCodec.signing`) and dropped.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from daemon.signing import Signing, Verdict
 
 logger = logging.getLogger(__name__)
 
@@ -70,12 +76,17 @@ class MavlinkCodec:
         Source system id of outgoing frames (the autopilot's, for a companion).
     component_id : int
         Source component id of outgoing frames (191, MAV_COMP_ID_ONBOARD_COMPUTER).
+    signing : Signing, optional
+        Sign outgoing frames and filter incoming ones by it (default: no signing).
     """
 
-    def __init__(self, *, system_id: int, component_id: int) -> None:
+    def __init__(
+        self, *, system_id: int, component_id: int, signing: Signing | None = None
+    ) -> None:
         if not 1 <= system_id <= 255 or not 0 <= component_id <= 255:
             raise ValueError(f"invalid MAVLink ids {system_id}/{component_id}")
         self.mav: Any = mavlink.MAVLink(None, system_id, component_id)
+        self.signing = signing
         self._buf = bytearray()
         self._bytes_in = 0
         self._frames_ok = 0
@@ -161,8 +172,17 @@ class MavlinkCodec:
                 i += 1  # resync: drop only the start byte and rescan
                 continue
             self._frames_ok += 1
-            out.append(msg)
             i += length
+            signing = self.signing
+            if (
+                signing is not None
+                and signing.verify(
+                    msg.get_msgbuf(), msg.get_msgId(), msg.get_srcSystem(), msg.get_srcComponent()
+                )
+                > Verdict.UNSIGNED_ACCEPTED
+            ):
+                continue  # refused (counted by the signing state)
+            out.append(msg)
         del buf[:i]
         if len(buf) > _MAX_BUFFER:  # cannot happen with valid lengths; defensive
             self._garbage += len(buf)
@@ -225,6 +245,8 @@ class MavlinkCodec:
             The complete frame, ready to write.
         """
         frame: bytes = msg.pack(self.mav)
+        if self.signing is not None:
+            frame = self.signing.sign(frame)
         self.mav.seq = (self.mav.seq + 1) % 256
         self._frames_out += 1
         return frame

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from configs import files
 from configs.schema import (
     FieldError,
@@ -47,6 +49,51 @@ def _cpus(v: Any) -> tuple[int, ...]:
     ):
         raise ValueError(f"expected a list of CPU numbers >= 0, got {v!r}")
     return tuple(int(c) for c in v)
+
+
+_MESSAGE_IDS = {cls.msgname: mid for mid, cls in mavlink.mavlink_map.items()}
+#: Never accepted unsigned when a signing key is set: what steers or reconfigures us.
+MUST_BE_SIGNED = frozenset(
+    (
+        mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
+        mavlink.MAVLINK_MSG_ID_COMMAND_INT,
+        mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+        mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT,
+        mavlink.MAVLINK_MSG_ID_SET_MODE,
+        mavlink.MAVLINK_MSG_ID_SETUP_SIGNING,
+    )
+)
+
+
+def _message_names(v: Any) -> tuple[str, ...]:
+    if not isinstance(v, list):
+        raise ValueError(f"expected a list of message names or ids, got {v!r}")
+    out = []
+    for item in v:
+        if isinstance(item, str) and item.upper() in _MESSAGE_IDS:
+            name = item.upper()
+        elif isinstance(item, int) and not isinstance(item, bool) and item in mavlink.mavlink_map:
+            name = mavlink.mavlink_map[item].msgname
+        else:
+            raise ValueError(f"{item!r} is not a message of the common dialect")
+        if _MESSAGE_IDS[name] in MUST_BE_SIGNED:
+            raise ValueError(f"{name} carries commands or set-points: it must be signed")
+        out.append(name)
+    return tuple(dict.fromkeys(out))
+
+
+def _sources(v: Any) -> tuple[tuple[int, int], ...]:
+    ok = isinstance(v, list) and all(
+        isinstance(p, list)
+        and len(p) == 2
+        and all(isinstance(i, int) and not isinstance(i, bool) for i in p)
+        and 1 <= p[0] <= 255
+        and 0 <= p[1] <= 255
+        for p in v
+    )
+    if not ok:
+        raise ValueError(f"expected [[sysid 1..255, compid 0..255], ...], got {v!r}")
+    return tuple((int(p[0]), int(p[1])) for p in v)
 
 
 # ----------------------------------------------------------------------- tables
@@ -79,6 +126,31 @@ class MavlinkConfig:
     command_timeout_s: float = field(0.5, number(0.01, 10.0), "COMMAND_ACK timeout, s")
     command_retries: int = field(3, integer(0, 20), "re-sends of an unacknowledged command")
     timesync_period_s: float = field(1.0, number(0.1, 60.0), "TIMESYNC request period, s")
+    signing_key_file: str = field(
+        "", string, "MAVLink 2 signing key (32 bytes raw or 64 hex, mode 0600); empty: off"
+    )
+    signing_link_id: int = field(0, integer(0, 255), "link id of our signatures")
+    accept_unsigned: tuple[str, ...] = field(
+        ("RADIO_STATUS",),
+        _message_names,
+        "with a key: messages (names or ids) accepted unsigned; never commands or set-points",
+    )
+    setpoint_sources: tuple[tuple[int, int], ...] = field(
+        (),
+        _sources,
+        "[[sysid, compid], …] whose set-points are taken (compid 0: any); [] = the GCS"
+        " 255/190 and the autopilot",
+    )
+
+    def accept_unsigned_ids(self) -> frozenset[int]:
+        """``accept_unsigned`` as message ids."""
+        return frozenset(_MESSAGE_IDS[name] for name in self.accept_unsigned)
+
+    def trusted_setpoint_sources(self) -> tuple[tuple[int, int], ...]:
+        """``setpoint_sources``, or when empty: the GCS (255/190) and the autopilot."""
+        if self.setpoint_sources:
+            return self.setpoint_sources
+        return ((255, 190), (self.autopilot_system_id, self.autopilot_component_id))
 
 
 @dataclass(frozen=True, slots=True)

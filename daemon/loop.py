@@ -98,6 +98,9 @@ class ControlLoop:
         self.clock = clock
         self.period_s = period_s
         self._events = EventLimiter(min_interval_s=1.0, burst=5)
+        # Set-point events (refused or new) have their own bucket: a client streaming them at
+        # 100 Hz must not flood the uplink with STATUSTEXT nor hide supervisor transitions.
+        self._setpoint_events = EventLimiter(min_interval_s=1.0, burst=5)
         self._state_vec = np.zeros(12)
         self.streaming_since_s = math.nan
         """Since when setpoints have been sent without a gap (monotonic s; NaN: not)."""
@@ -224,14 +227,23 @@ class ControlLoop:
             frame=frame,
             type_mask=type_mask,
         )
+        if why is None and core.setpoint == before:
+            return  # the same set-point again (a client streaming it): nothing to say
         if why is not None:
             self.setpoint_refusals += 1
-            logger.warning("set-point refused: %s", why)
-            self._statustext(4, f"ihmpcd: setpoint refused: {why}")
-        elif core.setpoint != before:
+        limiter = self._setpoint_events
+        if not limiter.allow(self.clock()):
+            return
+        extra = limiter.suffix()
+        if why is not None:
+            logger.warning("set-point refused: %s%s", why, extra)
+            text = f"ihmpcd: setpoint refused: {why}"
+            self._statustext(4, text[: 50 - len(extra)] + extra)
+        else:
             pos = core.setpoint.position_ned_m
-            logger.info("new set-point %s yaw %.3f rad", pos, core.setpoint.yaw_rad)
-            self._statustext(6, f"ihmpcd: setpoint {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f}")
+            logger.info("new set-point %s yaw %.3f rad%s", pos, core.setpoint.yaw_rad, extra)
+            text = f"ihmpcd: setpoint {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f}"
+            self._statustext(6, text[: 50 - len(extra)] + extra)
 
     def window_line(self, period_s: float) -> str:
         """The status period's figures (set-point rate, ticks, lateness, compute, solve)."""

@@ -10,18 +10,26 @@ injected ``sleep``, so a unit test drives it message by message.
 Incoming, from the configured autopilot system/component only:
 
 * ODOMETRY, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HIGHRES_IMU → the
-  :class:`~daemon.state.StateEstimator`; each new state calls ``on_state(t_rx_s)`` (the
-  ticker's notify/observe), and an autopilot reboot (its boot clock going back) asks for
-  the streams again;
+  :class:`~daemon.state.StateEstimator`; a read that brought new states calls
+  ``on_state(t_rx_s)`` once (the ticker's notify/observe: states in one read are coalesced),
+  and an autopilot reboot (the estimator's judgement) asks for the streams again. The work of
+  one call is bounded by the transport's read size (4096 bytes: at most 16 ODOMETRY, about
+  0.5 ms here), so a flood cannot hold the event loop for longer than that;
 * HEARTBEAT (not type 18, our own kind): link up, armed flag, PX4 main mode
   (``custom_mode`` bits 16–23); the first after a silence longer than ``link_timeout_s``
   asks for the streams;
 * COMMAND_ACK completes the pending :meth:`MavlinkRole.command`;
 * TIMESYNC: a request (``tc1 = 0``) is answered, the answer to our own gives the RTT.
 
-From anyone, SET_POSITION_TARGET_LOCAL_NED addressed to us is handed to
-``on_position_target`` as it is (the control core validates it). Everything else
-(COMMAND_LONG to us included) is recorded and ignored.
+SET_POSITION_TARGET_LOCAL_NED addressed to us from a trusted source (``[mavlink]
+setpoint_sources``: by default the GCS 255/190 and the autopilot) is handed to
+``on_position_target`` as it is (the control core validates it); from anyone else it is refused
+and counted (:attr:`MavlinkRole.untrusted_setpoints`, reported by the daemon at most once a
+second). Everything else (COMMAND_LONG to us included) is recorded and ignored.
+
+With a signing key (:class:`daemon.signing.Signing`) every frame we send is signed and only the
+frames the signing policy accepts reach any of the above: a set-point must be validly signed
+*and* come from a trusted source.
 
 Background loops (run each as a named task): :meth:`~MavlinkRole.heartbeat_loop`,
 :meth:`~MavlinkRole.streams_loop`, :meth:`~MavlinkRole.timesync_loop`,
@@ -48,6 +56,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from daemon.codec import CodecCounters, MavlinkCodec
 from daemon.config import MavlinkConfig, OffboardConfig
 from daemon.core import POSITION_TARGET_YAW_IGNORE
+from daemon.signing import Signing
 from daemon.state import (
     MSG_ATTITUDE_QUATERNION,
     MSG_HIGHRES_IMU,
@@ -139,7 +148,8 @@ class MavlinkRole:
     healthy : callable
         ``healthy(now_s)``: whether the loop deserves a HEARTBEAT now.
     record : callable
-        ``record(frame, t_unix_s)`` for every frame received and sent (the .tlog).
+        ``record(frame, t_unix_s)`` for every frame received and accepted, and every frame
+        written (the link calls :meth:`frame_written`): the .tlog.
     on_state : callable
         ``on_state(t_rx_s)`` after each new vehicle state (monotonic receive time, s).
     on_position_target : callable
@@ -160,6 +170,8 @@ class MavlinkRole:
         Wall clock, s since the epoch (record stamps).
     sleep : callable
         ``await sleep(delay_s)`` in the loops (a test passes a fake one).
+    signing : Signing, optional
+        MAVLink 2 signing (sign all we send, accept what its policy accepts); default: off.
     """
 
     def __init__(
@@ -180,6 +192,7 @@ class MavlinkRole:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         unix_clock: Callable[[], float] = time.time,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        signing: Signing | None = None,
     ) -> None:
         if not link_timeout_s > 0.0:
             raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
@@ -201,7 +214,14 @@ class MavlinkRole:
         self.sysid = config.autopilot_system_id  # a companion speaks as its autopilot's system
         self.compid = config.component_id
         self.autopilot = (config.autopilot_system_id, config.autopilot_component_id)
-        self.codec = MavlinkCodec(system_id=self.sysid, component_id=self.compid)
+        self.codec = MavlinkCodec(system_id=self.sysid, component_id=self.compid, signing=signing)
+        self.signing = signing
+        sources = config.trusted_setpoint_sources()
+        self._trusted_exact = frozenset(s for s in sources if s[1] != 0)
+        self._trusted_any_comp = frozenset(s[0] for s in sources if s[1] == 0)
+        self.untrusted_setpoints = 0
+        """SET_POSITION_TARGET_LOCAL_NED to us from a source not in ``setpoint_sources``."""
+        self.last_untrusted_source: tuple[int, int] | None = None
         self._healthy = healthy
         self._record = record
         self._on_state = on_state
@@ -214,6 +234,7 @@ class MavlinkRole:
         self._sleep = sleep
         # Link and autopilot status.
         self._hb_rx_s = -math.inf
+        self._hb_lost = False
         self.autopilot_armed = False
         self.autopilot_main_mode = -1
         self._reboots_seen = estimator.reboots
@@ -278,6 +299,7 @@ class MavlinkRole:
         wall = self._unix_clock()
         record = self._record
         ap_sys, ap_comp = self.autopilot
+        new_state = False
         for m in msgs:
             record(m.get_msgbuf(), wall)
             mid = m.get_msgId()
@@ -285,10 +307,10 @@ class MavlinkRole:
                 if mid in _STATE_IDS:
                     est = self.estimator
                     if est.update(m, t_rx_s) is not None:
+                        new_state = True
                         if est.reboots != self._reboots_seen:
                             self._reboots_seen = est.reboots
                             self._streams_wanted.set()
-                        self._on_state(t_rx_s)
                 elif mid == _HEARTBEAT:
                     self._on_heartbeat(m, t_rx_s)
                 elif mid == _COMMAND_ACK:
@@ -299,13 +321,26 @@ class MavlinkRole:
                     self._on_timesync(m)
             if mid == _POSITION_TARGET:
                 self._on_position_target_msg(m)
+        if new_state:
+            # States that came in one read are coalesced: the ticker hears of the newest only.
+            self._on_state(t_rx_s)
 
     def _on_heartbeat(self, m: Any, t_rx_s: float) -> None:
         if m.type == MAV_TYPE_ONBOARD_CONTROLLER:
             return
         if t_rx_s - self._hb_rx_s > self.link_timeout_s:
-            logger.info("autopilot %d/%d heartbeat: link up", *self.autopilot)
+            if self._hb_rx_s > -math.inf:
+                logger.info(
+                    "autopilot %d/%d heartbeat back after %.1f s",
+                    *self.autopilot,
+                    t_rx_s - self._hb_rx_s,
+                )
+            else:
+                logger.info("autopilot %d/%d heartbeat: link up", *self.autopilot)
+            # A silence: the autopilot may have rebooted, so its clock may restart.
+            self.estimator.heartbeat_gap()
             self._streams_wanted.set()
+        self._hb_lost = False
         self._hb_rx_s = t_rx_s
         self.autopilot_armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.autopilot_main_mode = (int(m.custom_mode) >> 16) & 0xFF
@@ -319,6 +354,11 @@ class MavlinkRole:
     def _on_position_target_msg(self, m: Any) -> None:
         if m.target_system != self.sysid or m.target_component != self.compid:
             return
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if src not in self._trusted_exact and src[0] not in self._trusted_any_comp:
+            self.untrusted_setpoints += 1
+            self.last_untrusted_source = src
+            return
         mask = int(m.type_mask)
         yaw = None if mask & POSITION_TARGET_YAW_IGNORE else float(m.yaw)
         self._on_position_target(
@@ -327,10 +367,16 @@ class MavlinkRole:
 
     # ================================================================= output
     def send(self, msg: Any) -> bool:
-        """Encode, record and write one message; False when the link dropped it."""
-        frame = self.codec.encode(msg)
+        """Encode and write one message; False when the link dropped it.
+
+        It is recorded once the link has written it (:meth:`frame_written`), so the .tlog
+        holds what went out, not what was queued and then dropped.
+        """
+        return self.link.write(self.codec.encode(msg))
+
+    def frame_written(self, frame: bytes) -> None:
+        """The link wrote ``frame`` whole (its ``on_written`` callback): record it."""
         self._record(frame, self._unix_clock())
-        return self.link.write(frame)
 
     def send_statustext(self, severity: int, text: str) -> None:
         """One STATUSTEXT (UTF-8, cut to 50 bytes), only while the device is open."""
@@ -384,7 +430,10 @@ class MavlinkRole:
             attempts += 1
             self.send(self.codec.mav.command_long_encode(*self.autopilot, command, attempt, *p))
             try:
-                result = await asyncio.wait_for(fut, self.config.command_timeout_s)
+                # asyncio.timeout, not wait_for: on 3.11 wait_for returns the result and drops
+                # our own cancellation when the ACK lands in the same loop turn (a stop hang).
+                async with asyncio.timeout(self.config.command_timeout_s):
+                    result = await fut
             except (TimeoutError, asyncio.CancelledError) as exc:
                 task = asyncio.current_task()
                 if isinstance(exc, asyncio.CancelledError) and task and task.cancelling():
@@ -395,11 +444,30 @@ class MavlinkRole:
             return CommandResult(command, result, attempts)
         return CommandResult(command, None, attempts)
 
+    def check_heartbeat(self, now_s: float) -> bool:
+        """Log (once per silence) that the autopilot's HEARTBEAT stopped; True when it has.
+
+        Called by :meth:`heartbeat_loop` each second, so a loss is logged within a second of
+        ``link_timeout_s``, with whether the supervisor was ACTIVE.
+        """
+        silent = now_s - self._hb_rx_s
+        if self._hb_lost or self._hb_rx_s == -math.inf or silent <= self.link_timeout_s:
+            return False
+        self._hb_lost = True
+        logger.warning(
+            "autopilot %d/%d heartbeat lost: none for %.1f s%s",
+            *self.autopilot,
+            silent,
+            " while ACTIVE" if self._supervisor_active() else "",
+        )
+        return True
+
     # ================================================================= loops
     async def heartbeat_loop(self) -> None:
         """HEARTBEAT (onboard controller) at 1 Hz, while the device is open and healthy."""
         while True:
             await self._sleep(1.0)
+            self.check_heartbeat(self._clock())
             if self.link.connected and self._healthy(self._clock()):
                 self.send(
                     self.codec.mav.heartbeat_encode(

@@ -23,6 +23,9 @@ class MemoryLink:
         ``on_write(frame)`` after each accepted write (a peer's receive side).
     on_connection : callable, optional
         ``on_connection(connected)`` on every change made by :meth:`set_connected`.
+    on_written : callable, optional
+        ``on_written(frame)`` after each accepted write, as the serial transport calls it once
+        a frame is on the wire (before ``on_write``).
     """
 
     def __init__(
@@ -31,10 +34,12 @@ class MemoryLink:
         connected: bool = True,
         on_write: Callable[[bytes], None] | None = None,
         on_connection: Callable[[bool], None] | None = None,
+        on_written: Callable[[bytes], None] | None = None,
     ) -> None:
         self._connected = connected
         self.on_write = on_write
         self.on_connection = on_connection
+        self.on_written = on_written
         self.written: list[bytes] = []
         self.dropped = 0
 
@@ -57,6 +62,8 @@ class MemoryLink:
             self.dropped += 1
             return False
         self.written.append(bytes(frame))
+        if self.on_written is not None:
+            self.on_written(frame)
         if self.on_write is not None:
             self.on_write(frame)
         return True

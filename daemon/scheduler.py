@@ -19,6 +19,13 @@ grid running on its own. With ``release_window_s`` a state that arrives shortly 
 deadline starts that tick at once: the deadline becomes the latest start, ``lateness_s`` is then
 negative, and a late state no longer waits for the next deadline.
 
+Both only make sense for a state stream at about the tick rate. When states come faster (an
+autopilot streaming ODOMETRY at 500 or 1000 Hz: every deadline has a state less than a
+millisecond old), steering by each of them would random-walk the grid (each moves it by up to
+``phase_step_s``) and release ticks early at random, so the tick rate would wander. The
+scheduler keeps an average of the state interval and, while it is below ``0.75·period``, neither
+steers nor releases: ticks run on the plain grid.
+
 Both return a :class:`TickTiming`. The clock and the sleep are injectable for tests.
 """
 
@@ -122,6 +129,8 @@ class DeadlineScheduler:
             raise ValueError("release_window_s must lie in [0, period_s)")
         self.release_window_s = release_window_s
         self.released_by_state = 0
+        self.state_interval_s = math.nan
+        """Average interval between observed states (time constant ~20 states), s."""
         self._rx_s = -math.inf
         self._release: asyncio.Event | None = None
         self._period_s = period_s
@@ -144,6 +153,11 @@ class DeadlineScheduler:
         """Exponential average (time constant ~20 ticks) of the start-to-start period, s."""
         return self._measured_s
 
+    @property
+    def states_faster_than_ticks(self) -> bool:
+        """Whether the average state interval is below 0.75 of the period (no phase lock)."""
+        return self.state_interval_s < 0.75 * self._period_s
+
     def reset(self, start_s: float | None = None) -> None:
         """Restart the grid at ``start_s`` (default: now)."""
         self._next_s = self._clock() if start_s is None else start_s
@@ -153,9 +167,16 @@ class DeadlineScheduler:
 
         The phase error is the distance, wrapped into ``[−period/2, period/2)``, from
         ``t_rx_s + phase_offset_s`` to the nearest deadline; the next deadline moves by
-        ``phase_gain`` times it, limited to ``±phase_step_s``.
+        ``phase_gain`` times it, limited to ``±phase_step_s``. Nothing is steered or released
+        while states come faster than the ticks (see the module docstring).
         """
+        if self._rx_s > -math.inf:
+            dt = t_rx_s - self._rx_s
+            m = self.state_interval_s
+            self.state_interval_s = dt if math.isnan(m) else m + 0.05 * (dt - m)
         self._rx_s = t_rx_s
+        if self.states_faster_than_ticks:
+            return
         if self._release is not None:
             self._release.set()
         if math.isnan(self._next_s) or self.phase_gain == 0.0:
@@ -171,7 +192,7 @@ class DeadlineScheduler:
         """Sleep until the next deadline and return its timing."""
         if math.isnan(self._next_s):
             self.reset()
-        if self.release_window_s > 0.0:
+        if self.release_window_s > 0.0 and not self.states_faster_than_ticks:
             await self._wait_for_state_or_deadline()
         else:
             await self._sleep_until(self._next_s)
@@ -215,7 +236,8 @@ class DeadlineScheduler:
                 return
             self._release.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._release.wait(), deadline - now)
+                async with asyncio.timeout(deadline - now):
+                    await self._release.wait()
 
 
 class LockstepTicker:
@@ -252,8 +274,11 @@ class LockstepTicker:
 
     async def wait(self) -> TickTiming:
         """Wait for the next state (or the timeout) and return the tick's timing."""
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for swallows a cancellation that
+        # arrives in the loop turn the state does, and the daemon would never stop.
         try:
-            await asyncio.wait_for(self._event.wait(), self.timeout_s)
+            async with asyncio.timeout(self.timeout_s):
+                await self._event.wait()
         except TimeoutError:
             self.timeouts += 1
         self._event.clear()

@@ -9,7 +9,9 @@ Writes never block: a frame is written at once when the kernel buffer has room, 
 queued (bounded, in bytes) and drained by ``loop.add_writer``. When the queue is full the
 oldest whole frames are dropped and counted — a late setpoint is worth less than a new
 one — but a frame already partly written is always finished, so the byte stream stays
-framed.
+framed. ``on_written(frame)`` is called when a frame's last byte has gone to the device, so a
+recording made there holds exactly what was sent (not what was queued and later dropped);
+:meth:`SerialTransport.drain` lets a stopping daemon send what is queued before it closes.
 
 When the device vanishes (read error, EOF, write error: a USB adapter unplugged, a pty
 master closed) the transport closes it and reopens the same path with jittered
@@ -70,6 +72,8 @@ class SerialTransport:
         ``on_data(data, t_rx_s)`` with the bytes read and the monotonic time (s) of the read.
     on_connection : callable, optional
         ``on_connection(connected)`` on every open and close.
+    on_written : callable, optional
+        ``on_written(frame)`` once each frame has been written whole to the device.
     backoff_initial_s, backoff_max_s : float
         Reconnect delay bounds, s; the delay doubles after each failure, with ±25 % jitter.
     max_queued_bytes : int
@@ -86,6 +90,7 @@ class SerialTransport:
         backoff_initial_s: float = 0.05,
         backoff_max_s: float = 2.0,
         max_queued_bytes: int = 2048,
+        on_written: Callable[[bytes], None] | None = None,
     ) -> None:
         if baud <= 0 or backoff_initial_s <= 0 or backoff_max_s < backoff_initial_s:
             raise ValueError("invalid transport parameters")
@@ -93,12 +98,15 @@ class SerialTransport:
         self.baud = baud
         self._on_data = on_data
         self._on_connection = on_connection
+        self._on_written = on_written or (lambda frame: None)
         self._backoff_initial_s = backoff_initial_s
         self._backoff_max_s = backoff_max_s
         self._max_queued = max_queued_bytes
         self._port: Any = None
         self._fd = -1
-        self._queue: collections.deque[memoryview] = collections.deque()
+        # (bytes still to write, the whole frame) per queued frame.
+        self._queue: collections.deque[tuple[memoryview, bytes]] = collections.deque()
+        self._drained: asyncio.Event = asyncio.Event()
         self._queued = 0
         self._head_started = False
         self._lost: asyncio.Event = asyncio.Event()
@@ -160,8 +168,23 @@ class SerialTransport:
             if not self._closing:
                 await asyncio.sleep(delay * random.uniform(0.75, 1.25))
 
+    async def drain(self, timeout_s: float) -> bool:
+        """Wait until the write queue is empty (or the link down), at most ``timeout_s``.
+
+        Returns
+        -------
+        bool
+            Whether nothing is left queued.
+        """
+        if self._queue and self._fd >= 0:
+            self._drained.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(timeout_s):
+                    await self._drained.wait()
+        return not self._queue
+
     def close(self) -> None:
-        """Stop reconnecting and close the device."""
+        """Stop reconnecting and close the device (what is still queued is dropped)."""
         self._closing = True
         self._lost.set()
         self._teardown()
@@ -201,6 +224,7 @@ class SerialTransport:
         self._queue.clear()
         self._queued = 0
         self._head_started = False
+        self._drained.set()
         with contextlib.suppress(OSError, serial.SerialException):
             self._port.close()
         self._port = None
@@ -212,6 +236,7 @@ class SerialTransport:
         if self._fd >= 0:
             logger.warning("%s: link lost: %s", self.device, exc if exc else "EOF")
         self._lost.set()
+        self._drained.set()
         if self._loop is not None and self._fd >= 0:
             self._loop.remove_reader(self._fd)
             self._loop.remove_writer(self._fd)
@@ -259,19 +284,20 @@ class SerialTransport:
                 return False
             self._bytes_out += n
             if n == len(frame):
+                self._on_written(frame)
                 return True
             self._head_started = n > 0
-            self._queue.append(memoryview(frame)[n:])
+            self._queue.append((memoryview(frame)[n:], frame))
             self._queued += len(frame) - n
             assert self._loop is not None
             self._loop.add_writer(self._fd, self._on_writable)
             return True
-        self._queue.append(memoryview(frame))
+        self._queue.append((memoryview(frame), frame))
         self._queued += len(frame)
         # Drop oldest whole frames (never a partly written head) while over the bound.
         first = 1 if self._head_started else 0
         while self._queued > self._max_queued and len(self._queue) > first + 1:
-            victim = self._queue[first]
+            victim = self._queue[first][0]
             del self._queue[first]
             self._queued -= len(victim)
             self._dropped += 1
@@ -279,7 +305,7 @@ class SerialTransport:
 
     def _on_writable(self) -> None:
         while self._queue:
-            head = self._queue[0]
+            head, frame = self._queue[0]
             try:
                 n = os.write(self._fd, head)
             except BlockingIOError:
@@ -290,10 +316,12 @@ class SerialTransport:
             self._bytes_out += n
             self._queued -= n
             if n < len(head):
-                self._queue[0] = head[n:]
+                self._queue[0] = (head[n:], frame)
                 self._head_started = True
                 return
             self._queue.popleft()
             self._head_started = False
+            self._on_written(frame)
         assert self._loop is not None
         self._loop.remove_writer(self._fd)
+        self._drained.set()

@@ -78,6 +78,8 @@ class Simulation:
         The DroneCAN actuator bus (``--can-link``): once it has engaged (first RawCommand) the
         plant's actuators follow its ESC and servo nodes instead of the emulated PX4, and
         scenario time counts from that engagement instead of OFFBOARD's.
+    signing_key : bytes, optional
+        MAVLink 2 signing key of the PX4 and the GCS (pymavlink's signing; link ids 0 and 1).
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class Simulation:
         lockstep: bool,
         log: TruthLog | None,
         can: CanBusEmulator | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
         self.model = model
         self.can = can
@@ -126,8 +129,10 @@ class Simulation:
         if not start.airborne:
             self.plant.set_actuators(np.zeros(9))
             self.plant.on_ground = True
-        self.codec = MavlinkCodec(PX4_SYSTEM_ID, PX4_COMPONENT_ID)
-        self.gcs_codec = MavlinkCodec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        self.codec = MavlinkCodec(PX4_SYSTEM_ID, PX4_COMPONENT_ID, signing_key=signing_key)
+        self.gcs_codec = MavlinkCodec(
+            GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing_key=signing_key, link_id=1
+        )
         self.link_stats = LinkStats()
         link = config.link
         self.uart_tx = UartTx(

@@ -123,6 +123,7 @@ class Rig:
             sleep=self.sleep,
         )
         self.link.on_connection = self.role.on_connection
+        self.link.on_written = self.role.frame_written
 
     # ----------------------------------------------------------------- the peers
     def feed(self, frame: bytes, t_rx_s: float | None = None) -> None:
@@ -287,9 +288,12 @@ def test_streams_on_link_up_and_again_after_a_reboot() -> None:
         rig.feed(ap.odometry(50_010_000), 101.02)
         await _settle()
         assert requests() == 1
-        rig.feed(ap.odometry(2_000_000), 101.03)  # boot clock back by 48 s: a reboot
-        await _until(lambda: requests() == 2)
+        rig.feed(ap.odometry(2_000_000), 101.03)  # boot clock back 48 s, heartbeat on: no
+        await _settle()  # reboot (a stale or replayed state), so no request
+        assert requests() == 1 and rig.role.estimator.reboots == 0
         rig.feed(ap.heartbeat(), 104.5)  # after 3.5 s of silence: link up again
+        await _until(lambda: requests() == 2)
+        rig.feed(ap.odometry(2_000_000), 104.6)  # up 2 s after 3.5 s of silence: a reboot
         await _until(lambda: requests() == 3)
         await _settle()
         task.cancel()
@@ -302,7 +306,8 @@ def test_streams_on_link_up_and_again_after_a_reboot() -> None:
     for m in cmds:
         assert (m.target_system, m.target_component) == AUTOPILOT
         assert (m.command, m.confirmation, m.param1, m.param2) == (511, 0, 331, 10_000)
-    assert rig.states == [101.01, 101.02, 101.03]
+    assert rig.states == [101.01, 101.02, 104.6]
+    assert rig.role.estimator.reboots == 1
     res = rig.role.stream_results[MSG_ODOMETRY]
     assert res.accepted and res.attempts == 1
 
@@ -569,3 +574,31 @@ def test_constructor_checks() -> None:
         MavlinkRole(link_timeout_s=3.0, offboard=OffboardConfig(enable=True), **kw)
     role = MavlinkRole(link_timeout_s=3.0, **kw)
     assert role.stream_ids() == [MSG_ODOMETRY] and (role.sysid, role.compid) == US
+
+
+def test_heartbeat_loss_is_logged_once_with_the_mode(caplog: pytest.LogCaptureFixture) -> None:
+    rig = Rig()
+    rig.active = True
+    caplog.set_level("INFO", logger="daemon.mavlink_role")
+    assert not rig.role.check_heartbeat(100.0)  # never had one: nothing to lose
+    rig.feed(rig.autopilot.heartbeat(), 100.0)
+    assert not rig.role.check_heartbeat(102.9)
+    assert rig.role.check_heartbeat(103.5)  # 3.5 s > link_timeout_s
+    assert not rig.role.check_heartbeat(104.5)  # once per silence
+    rig.feed(rig.autopilot.heartbeat(), 105.0)
+    lines = [r.getMessage() for r in caplog.records]
+    assert any("heartbeat lost: none for 3.5 s while ACTIVE" in m for m in lines)
+    assert any("heartbeat back after 5.0 s" in m for m in lines)
+    assert rig.role.check_heartbeat(108.5)  # a new silence is logged again
+
+
+def test_states_in_one_read_are_coalesced_for_the_ticker() -> None:
+    rig = Rig()
+    ap = rig.autopilot
+    burst = b"".join(ap.odometry(1_000_000 + 10_000 * k) for k in range(5))
+    rig.feed(burst, 100.0)  # five states in one read: all taken, the ticker told once
+    assert rig.states == [100.0]
+    assert rig.role.estimator.latest is not None
+    assert rig.role.estimator.latest.time_boot_us == 1_040_000
+    rig.feed(ap.odometry(1_050_000), 100.01)
+    assert rig.states == [100.0, 100.01]

@@ -195,3 +195,59 @@ def test_a_state_already_used_does_not_release_the_next_tick() -> None:
 
     gap = _run(go())
     assert gap >= 0.019  # waited for the deadline
+
+
+def test_states_faster_than_the_ticks_neither_steer_nor_release() -> None:
+    """ODOMETRY at 1000 Hz on a 100 Hz grid: the grid stays on its deadlines (no random walk
+    by ten steering steps a period, no early release), and no tick is missed."""
+    clock = FakeClock()
+    sched = DeadlineScheduler(
+        0.01, clock=clock, sleep_until=clock.sleep_until, release_window_s=0.005
+    )
+    sched.reset(100.0)
+
+    async def go() -> list[float]:
+        deadlines = []
+        t_state = 99.9
+        k = 0
+        for _ in range(200):
+            tick = await sched.wait()
+            deadlines.append(tick.deadline_s - tick.start_s)
+            while t_state < tick.start_s + 0.0099:  # the states of the next 10 ms, 1 ms apart
+                k += 1
+                t_state += 0.0013 if k % 2 else 0.0007  # jittered
+                sched.observe(t_state)
+            clock.t += 0.0002  # compute
+        return deadlines
+
+    offsets = _run(go())
+    assert sched.states_faster_than_ticks
+    assert sched.state_interval_s == pytest.approx(0.001, rel=0.1)
+    assert sched.missed_total == 0 and sched.released_by_state == 0
+    assert max(abs(o) for o in offsets) < 1e-9  # every tick at its deadline, on the grid
+
+
+def test_a_stop_in_the_same_turn_as_a_state_cancels_the_lockstep_wait() -> None:
+    """Python 3.11's asyncio.wait_for returned the state and dropped the cancellation when both
+    came in one loop turn, so SIGTERM never ended the control task (20 of 20 here before)."""
+
+    async def go() -> int:
+        ended = 0
+        for _ in range(20):
+            ticker = LockstepTicker(1.0)
+
+            async def control(t: LockstepTicker = ticker) -> None:
+                while True:
+                    await t.wait()
+
+            task = asyncio.create_task(control())
+            await asyncio.sleep(0)
+            await asyncio.sleep(0)
+            ticker.notify(0.0)  # a state arrives ...
+            task.cancel()  # ... in the turn the stop does
+            done, _ = await asyncio.wait([task], timeout=1.0)
+            ended += len(done)
+            task.cancel()
+        return ended
+
+    assert _run(go()) == 20
