@@ -16,6 +16,7 @@ import os
 import signal
 import sys
 from collections.abc import Sequence
+from types import FrameType
 from typing import Any, NoReturn
 
 # One BLAS thread: OpenBLAS's pool turns microsecond LAPACK calls into millisecond stalls on
@@ -23,7 +24,24 @@ from typing import Any, NoReturn
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from configs import files
+
+# A SIGTERM during the start-up (imports, config, the controller's build: about half a second)
+# would otherwise kill the process by the signal's default action: a stop that is not clean
+# (exit -15, no summary). It is noted here, before anything heavy is imported, and honoured as
+# soon as the daemon can act on it.
+_stop_requested = False
+
+
+def _note_stop(signum: int, _frame: FrameType | None) -> None:
+    global _stop_requested
+    _stop_requested = True
+
+
+if __name__ == "__main__":  # python -m daemon; the console script installs it in main()
+    for _sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(_sig, _note_stop)
+
+from configs import files  # after the start-up signal handler
 from daemon.config import DaemonConfig, load_config
 from daemon.errors import ConfigError, DaemonError
 
@@ -122,6 +140,8 @@ async def _amain(cfg: DaemonConfig, controller: Any) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, daemon.stop)
+    if _stop_requested:  # a signal came while it was being built: start and stop at once
+        daemon.stop()
     await daemon.run()
 
 
@@ -147,6 +167,9 @@ def load_controller(cfg: DaemonConfig) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``ihmpcd``."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        if signal.getsignal(sig) is not _note_stop:
+            signal.signal(sig, _note_stop)
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level,
@@ -161,6 +184,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_CONFIG
     if args.check_config:
         print(f"{cfg.path}: OK")
+        return EXIT_OK
+    if _stop_requested:
+        logger.info("stopped during start-up (signal before the loop ran)")
         return EXIT_OK
     try:
         asyncio.run(_amain(cfg, controller))

@@ -43,11 +43,12 @@ from daemon.loop import ControlLoop
 from daemon.mavlink_role import MavlinkRole
 from daemon.notify import Notifier
 from daemon.output import MavlinkOutput, Output
-from daemon.recorder import STATUS_CODES, Recorder
+from daemon.recorder import Recorder
 from daemon.scheduler import LockstepTicker, make_ticker
 from daemon.signing import Signing, load_key
 from daemon.state import StateEstimator
 from daemon.supervisor import Mode, Plausibility, Supervisor
+from daemon.ticklog import STATUS_CODES
 from daemon.transport import SerialTransport
 
 logger = logging.getLogger(__name__)

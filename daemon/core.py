@@ -32,9 +32,9 @@ import numpy.typing as npt
 
 from daemon.actuators import ActuatorCommand, ActuatorMap
 from daemon.config import ReferenceConfig
-from daemon.recorder import TickStatus
 from daemon.state import MAV_FRAME_LOCAL_NED, wrap_pi, yaw_fixed_frame
 from daemon.supervisor import Mode, Plausibility, Supervisor, Transition
+from daemon.ticklog import TickStatus
 
 logger = logging.getLogger(__name__)
 
@@ -197,7 +197,7 @@ class ControlCore:
             Its age, s.
         link_up : bool
             The autopilot's HEARTBEAT is recent.
-        row : structured scalar of ``daemon.recorder.TICK_DTYPE``
+        row : structured scalar of ``daemon.ticklog.TICK_DTYPE``
             Filled with everything but ``sent``, ``latency_s``, timing and output status.
         """
         sup = self.supervisor

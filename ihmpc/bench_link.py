@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -33,7 +34,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from configs.files import vehicle_config_path
 
-__all__ = ["LinkBenchResult", "run_link_bench"]
+__all__ = ["LinkBenchResult", "StopBenchResult", "run_link_bench", "run_stop_bench"]
 
 UART_BYTES_PER_S = 921_600 / 10  # 8N1
 WARMUP_S = 2.0
@@ -144,86 +145,111 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class _Flood:
+    """The stand-in's sending schedule: HEARTBEAT 1 Hz, ODOMETRY at ``odometry_hz``, filler."""
+
+    def __init__(self, stand_in: _StandIn, odometry_hz: float, *, fill: bool) -> None:
+        self.s = stand_in
+        self.period = 1.0 / odometry_hz
+        self.fill_bytes_per_s = (
+            max(0.0, UART_BYTES_PER_S - odometry_hz * 244) if fill else 0.0  # 244 B an ODOMETRY
+        )
+        now = time.monotonic()
+        self.next_odo = self.next_hb = self.last = now
+        self.budget = 0.0
+        self.k = 0
+
+    def step(self) -> None:
+        """Send what is due, read what came, sleep until the next send (at most 1 ms)."""
+        s, now = self.s, time.monotonic()
+        if now >= self.next_hb:
+            s.send(s.heartbeat())
+            self.next_hb += 1.0
+        if now >= self.next_odo:
+            s.send(s.odometry(now))
+            self.next_odo += self.period
+            if self.next_odo < now - 10 * self.period:  # the bench itself fell behind: no burst
+                self.next_odo = now + self.period
+        if self.fill_bytes_per_s:  # what ODOMETRY leaves of a 921600-baud UART's capacity
+            self.budget += self.fill_bytes_per_s * (now - self.last)
+            self.last = now
+            while self.budget > 60:
+                f = s.filler(self.k)
+                self.k += 1
+                self.budget -= len(f)
+                s.send(f)
+        s.poll()
+        sleep = min(self.next_odo, self.next_hb) - time.monotonic()
+        time.sleep(max(0.0, min(sleep, 1e-3)))
+
+
+class _Rig:
+    """A pty pair, the daemon's config and command, and the stand-in on the master."""
+
+    def __init__(self, workdir: Path, name: str, odometry_hz: float, python: str) -> None:
+        from ihmpc.fly import write_toml
+
+        doc = tomllib.loads(vehicle_config_path().read_text())
+        ref = tuple(doc.get("reference", {}).get("position_ned_m", (0.0, 0.0, -1.5)))
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.master)
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.link = workdir / f"pty-{name}"
+        with contextlib.suppress(FileNotFoundError):
+            self.link.unlink()
+        self.link.symlink_to(os.ttyname(self.slave))
+        self.logs = workdir / f"logs-{name}"
+        self.logs.mkdir(exist_ok=True)
+        doc.setdefault("mavlink", {}).update({"stream_rate_hz": float(odometry_hz)})
+        cfg = write_toml(doc, workdir / f"ihmpcd-{name}.toml")
+        self.cmd = [python, "-m", "daemon", "--config", str(cfg), "--device", str(self.link)]
+        self.cmd += ["--log-dir", str(self.logs), "--log-level", "WARNING"]
+        self.stand_in = _StandIn(self.master, (float(ref[0]), float(ref[1]), float(ref[2])))
+
+    def start(self) -> subprocess.Popen[bytes]:
+        with (self.logs / "ihmpcd.log").open("ab") as err:
+            return subprocess.Popen(self.cmd, stderr=err, stdout=subprocess.DEVNULL)
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+        self.link.unlink()
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def _run_one(
     odometry_hz: float, *, duration_s: float, fill: bool, workdir: Path, python: str
 ) -> LinkBenchResult:
-    doc = tomllib.loads(vehicle_config_path().read_text())
-    ref = tuple(doc.get("reference", {}).get("position_ned_m", (0.0, 0.0, -1.5)))
-    master, slave = os.openpty()
-    tty.setraw(master)
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    link = workdir / f"pty-{odometry_hz:g}"
-    with contextlib.suppress(FileNotFoundError):
-        link.unlink()
-    link.symlink_to(os.ttyname(slave))
-    logs = workdir / f"logs-{odometry_hz:g}{'-fill' if fill else ''}"
-    logs.mkdir(exist_ok=True)
-    doc.setdefault("mavlink", {}).update({"stream_rate_hz": float(odometry_hz)})
-    doc.setdefault("recording", {}).update({"tlog": False})
-    from ihmpc.fly import write_toml
-
-    cfg = write_toml(doc, workdir / f"ihmpcd-{odometry_hz:g}.toml")
-    cmd = [python, "-m", "daemon", "--config", str(cfg), "--device", str(link)]
-    cmd += ["--log-dir", str(logs), "--log-level", "WARNING"]
-    stand_in = _StandIn(master, (float(ref[0]), float(ref[1]), float(ref[2])))
-    err = (logs / "ihmpcd.log").open("wb")
-    proc = subprocess.Popen(cmd, stderr=err, stdout=subprocess.DEVNULL)
+    rig = _Rig(workdir, f"{odometry_hz:g}{'-fill' if fill else ''}", odometry_hz, python)
+    stand_in = rig.stand_in
+    proc = rig.start()
     try:
-        t0 = time.monotonic()
-        period = 1.0 / odometry_hz
-        next_odo = t0
-        next_hb = t0
-        fill_budget = 0.0
-        fill_bytes_per_s = max(0.0, UART_BYTES_PER_S - odometry_hz * 244)  # 244 B an ODOMETRY
-        last = t0
-        cpu_start = math.nan
-        k = 0
-        end = t0 + WARMUP_S + duration_s
-        t_start_count = t0 + WARMUP_S
-        bytes_at_start = 0
-        while True:
-            now = time.monotonic()
-            if now >= end:
-                break
-            if now >= next_hb:
-                stand_in.send(stand_in.heartbeat())
-                next_hb += 1.0
-            if now >= next_odo:
-                stand_in.send(stand_in.odometry(now))
-                next_odo += period
-                if next_odo < now - 10 * period:  # the bench itself fell behind: no burst
-                    next_odo = now + period
-            if fill:  # what ODOMETRY leaves of a 921600-baud UART's capacity
-                fill_budget += fill_bytes_per_s * (now - last)
-                last = now
-                while fill_budget > 60:
-                    f = stand_in.filler(k)
-                    k += 1
-                    fill_budget -= len(f)
-                    stand_in.send(f)
-            if bytes_at_start == 0 and now >= t_start_count:
-                bytes_at_start = stand_in.bytes_out
-                cpu_start = _cpu_s(proc.pid)
-            stand_in.poll()
-            sleep = min(next_odo, next_hb) - time.monotonic()
-            time.sleep(max(0.0, min(sleep, 1e-3)))
+        flood = _Flood(stand_in, odometry_hz, fill=fill)
+        t_start_count = time.monotonic() + WARMUP_S
+        end = t_start_count + duration_s
+        while time.monotonic() < t_start_count:
+            flood.step()
+        bytes_at_start = stand_in.bytes_out
+        cpu_start = _cpu_s(proc.pid)
+        while time.monotonic() < end:
+            flood.step()
         bytes_window = stand_in.bytes_out - bytes_at_start
         cpu_pct = 100.0 * (_cpu_s(proc.pid) - cpu_start) / duration_s
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        err.close()
-        os.close(master)
-        os.close(slave)
-        link.unlink()
+        _stop(proc)
+        rig.close()
     times = np.array([t for t in stand_in.setpoint_times if t_start_count <= t < end])
     intervals = np.diff(times) * 1e3 if times.size > 1 else np.array([math.nan])
-    missed, ticks = _daemon_ticks(logs, t_start_count, end)
+    missed, ticks = _daemon_ticks(rig.logs, t_start_count, end)
     return LinkBenchResult(
         odometry_hz=odometry_hz,
         fill=fill,
@@ -244,9 +270,98 @@ def _run_one(
     )
 
 
+@dataclass(frozen=True)
+class StopBenchResult:
+    """SIGTERM to exit of the real daemon under a flood, over many cycles."""
+
+    cycles: int
+    stop_ms: dict[str, float]
+    over_1_s: int
+    bad_exits: int
+    unreadable_logs: int
+    bad_exit_details: tuple[str, ...] = ()
+    """Per bad exit: the exit status and the last line of its stderr."""
+    killed_before_handler: int = 0
+    """SIGTERMs that came before the interpreter had run the daemon's first lines (its handler
+    is the first thing it installs): the default action ended it, nothing was open yet, and
+    systemd counts a SIGTERM death as a clean stop. Not bad exits."""
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON form."""
+        return {
+            "cycles": self.cycles,
+            "stop_ms": self.stop_ms,
+            "over_1_s": self.over_1_s,
+            "bad_exits": self.bad_exits,
+            "unreadable_logs": self.unreadable_logs,
+            "bad_exit_details": list(self.bad_exit_details),
+            "killed_before_handler": self.killed_before_handler,
+        }
+
+
+def run_stop_bench(
+    cycles: int, *, odometry_hz: float = 1000.0, seed: int = 0, python: str = sys.executable
+) -> StopBenchResult:
+    """Start ``ihmpcd``, flood it, SIGTERM it at a random moment (0.05–3 s after start: while it
+    starts up, before the link is up, waiting for the state, flying), time until it exited;
+    ``cycles`` times.
+
+    Each cycle's tick log must read whole (no ignored tail, no gap); a non-zero exit or a
+    stop that needed SIGKILL (10 s) is a bad exit.
+    """
+    from daemon.ticklog import read_tick_log
+
+    rng = np.random.default_rng(seed)
+    stops: list[float] = []
+    details: list[str] = []
+    unreadable = early = 0
+    with tempfile.TemporaryDirectory(prefix="ihmpc-bench-stop-") as tmp:
+        for k in range(cycles):
+            rig = _Rig(Path(tmp), f"stop{k}", odometry_hz, python)
+            proc = rig.start()
+            try:
+                flood = _Flood(rig.stand_in, odometry_hz, fill=False)
+                until = time.monotonic() + float(rng.uniform(0.05, 3.0))
+                while time.monotonic() < until:
+                    flood.step()
+                t0 = time.monotonic()
+                proc.send_signal(signal.SIGTERM)
+                while proc.poll() is None and time.monotonic() - t0 < 10.0:
+                    flood.step()  # the flood goes on while it stops
+                stops.append(time.monotonic() - t0)
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+                if proc.returncode != 0:
+                    err = (rig.logs / "ihmpcd.log").read_text(errors="replace").splitlines()
+                    if proc.returncode == -signal.SIGTERM and not err:
+                        early += 1
+                    else:
+                        details.append(f"exit {proc.returncode}: {err[-1] if err else ''}")
+            finally:
+                rig.close()
+            for path in rig.logs.glob("*.ihtl"):
+                log = read_tick_log(path)
+                unreadable += bool(log.ignored_bytes or log.gaps)
+    ms = np.array(stops) * 1e3
+    return StopBenchResult(
+        cycles=cycles,
+        stop_ms={
+            "p50": float(np.percentile(ms, 50)),
+            "p99": float(np.percentile(ms, 99)),
+            "max": float(ms.max()),
+        },
+        over_1_s=int((ms > 1000.0).sum()),
+        bad_exits=len(details),
+        unreadable_logs=unreadable,
+        bad_exit_details=tuple(details),
+        killed_before_handler=early,
+    )
+
+
 def _daemon_ticks(logs: Path, t0: float, t1: float) -> tuple[int, int]:
     """Missed ticks and ticks in ``[t0, t1)`` (monotonic s, the same clock) from the tick log."""
-    from daemon.recorder import read_tick_log
+    from daemon.ticklog import read_tick_log
 
     paths = sorted(logs.glob("*.ihtl"))
     if not paths:

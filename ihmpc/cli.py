@@ -64,6 +64,52 @@ def _output_path(target: str, flag: str) -> Path:
         raise _UsageError(f"{flag} {exc}") from None
 
 
+def _bench_link(args: argparse.Namespace) -> int:
+    from .bench_link import run_link_bench, run_stop_bench
+
+    try:
+        rates = [float(r) for r in args.rates.split(",")]
+    except ValueError:
+        raise _UsageError(f"--rates {args.rates!r}: expected Hz, comma-separated") from None
+    if not rates or min(rates) <= 0 or args.duration <= 0 or args.stop_cycles < 0:
+        raise _UsageError("--rates, --duration must be > 0 and --stop-cycles >= 0")
+    out: dict[str, object] = {}
+    links = run_link_bench(rates, duration_s=args.duration, fill=args.fill)
+    out["link"] = [r.summary() for r in links]
+    stop = run_stop_bench(args.stop_cycles) if args.stop_cycles else None
+    if stop is not None:
+        out["stop"] = stop.summary()
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(
+        f"ihmpc bench link — the real ihmpcd on a pty, a pymavlink stand-in PX4"
+        f"{' filling a 921600-baud UART' if args.fill else ''}, {args.duration:g} s a rate"
+    )
+    print(
+        f"{'ODOMETRY Hz':>12}{'to daemon kB/s':>16}{'setpoints Hz':>14}{'missed':>8}"
+        f"{'interval ms p1/p50/p99/max':>30}{'daemon CPU':>12}"
+    )
+    for r in links:
+        iv = r.interval_ms
+        ivs = f"{iv['p1']:.2f}/{iv['p50']:.2f}/{iv['p99']:.2f}/{iv['max']:.2f}"
+        print(
+            f"{r.odometry_hz:>12g}{r.bytes_in_per_s / 1e3:>16.1f}{r.setpoint_hz:>14.2f}"
+            f"{r.missed_ticks:>8d}{ivs:>30}{r.daemon_cpu_pct:>11.1f}%"
+        )
+    if stop is not None:
+        ms = stop.stop_ms
+        print(
+            f"SIGTERM under a 1 kHz flood, {stop.cycles} cycles: stop ms p50 {ms['p50']:.0f}"
+            f" p99 {ms['p99']:.0f} max {ms['max']:.0f}, over 1 s {stop.over_1_s},"
+            f" bad exits {stop.bad_exits}, unreadable logs {stop.unreadable_logs},"
+            f" killed before its handler {stop.killed_before_handler}"
+        )
+        for line in stop.bad_exit_details:
+            print(f"  bad exit: {line}")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from configs.files import ConfigError, read_toml
     from mpc import ControllerConfig
@@ -320,6 +366,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--goto-hold-ticks", type=int, default=2000, help="ticks each goto set-point is held"
     )
     mpc_bench.set_defaults(func=_bench)
+    link_bench = bench_sub.add_parser(
+        "link", help="the real daemon under a flood of ODOMETRY (and SIGTERM under it)"
+    )
+    link_bench.add_argument("--rates", default="100,500,1000", help="ODOMETRY rates, Hz")
+    link_bench.add_argument("--duration", type=float, default=10.0, help="s measured a rate")
+    link_bench.add_argument(
+        "--fill", action="store_true", help="fill the rest of a 921600-baud UART with telemetry"
+    )
+    link_bench.add_argument(
+        "--stop-cycles", type=int, default=0, help="then time this many SIGTERM stops"
+    )
+    link_bench.add_argument("--json", action="store_true", help="print one JSON object")
+    link_bench.set_defaults(func=_bench_link)
 
     from sitl.scenario_file import ScenarioError, resolve_scenario, scenario_choices
 

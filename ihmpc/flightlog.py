@@ -5,7 +5,7 @@ A *log folder* is what ``ihmpc fly --log-dir DIR`` leaves (any of these files ma
 =================  ==========================================================================
 file               written by, content
 =================  ==========================================================================
-``*.ihtl``         ihmpcd: one record per tick (``daemon.recorder.TICK_DTYPE``)
+``*.ihtl``         ihmpcd: one record per tick (``daemon.ticklog.TICK_DTYPE``)
 ``*.tlog``         ihmpcd: every MAVLink frame, both directions, with a µs Unix time stamp
 ``ihmpcd-*.log``   ihmpcd with output = can: every CAN frame, both directions (candump)
 ``truth.csv``      ihmpc-sitl: true state, thrusts, actuators, set-point; one row per 10 ms
@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from daemon.recorder import TickLog, read_tick_log
+from daemon.ticklog import TickLog, read_tick_log
 
 logger = logging.getLogger(__name__)
 

@@ -425,7 +425,7 @@ def summarize(flight: FlightLog, *, bounds: Bounds | None = None) -> Summary:
         compute = Percentiles.of(np.where(r["sent"] == 1, r["compute_s"], np.nan), 1e3)
         sent = r["sent"] == 1
         commanded = _violation(r["u"][sent], bounds.thrust_lower_n, bounds.thrust_upper_n)
-        from daemon.recorder import STATUS_CODES
+        from daemon.ticklog import STATUS_CODES
 
         known = header.get("status_names") or {v: k for k, v in STATUS_CODES.items()}
         names = {int(k): str(v) for k, v in known.items()}

@@ -177,7 +177,7 @@ def _replay_inputs(
     Both NaN where the core sends nothing (its FAILSAFE belongs to the output).
     """
     from daemon.core import Setpoint
-    from daemon.recorder import TICK_DTYPE
+    from daemon.ticklog import TICK_DTYPE
 
     out = np.full((len(ticks), 9), np.nan)
     out_controls = np.full((len(ticks), 16), np.nan)

@@ -74,8 +74,8 @@ class RecordedTicks:
 
 def _from_tick_log(path: Path) -> RecordedTicks:
     from daemon.core import Setpoint
-    from daemon.recorder import read_tick_log
     from daemon.supervisor import Mode
+    from daemon.ticklog import read_tick_log
 
     log = read_tick_log(path)
     r = log.records
@@ -217,7 +217,7 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
 def _lockstep(tlog: Path, cfg: Any) -> bool:
     """Whether the daemon that wrote ``tlog`` ticked in lockstep: ``[loop] lockstep``, else the
     header of the tick log next to it (``ihmpcd --lockstep`` is a flag, not in the config)."""
-    from daemon.recorder import read_tick_log_header
+    from daemon.ticklog import read_tick_log_header
 
     if cfg.loop.lockstep:
         return True

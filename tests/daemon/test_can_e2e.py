@@ -19,8 +19,8 @@ import pytest
 from test_e2e_sitl import ROOT, write_config
 
 from daemon.can.log import read_commands
-from daemon.recorder import TickLog, read_tick_log
 from daemon.supervisor import Mode
+from daemon.ticklog import TickLog, read_tick_log
 
 pytestmark = pytest.mark.slow
 LIMIT = math.radians(12.0)

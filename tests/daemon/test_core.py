@@ -12,8 +12,8 @@ from configs.vehicle import load_controller
 from daemon.actuators import ActuatorMap
 from daemon.config import ReferenceConfig, SupervisorConfig
 from daemon.core import ControlCore, Setpoint
-from daemon.recorder import TICK_DTYPE, TickStatus
 from daemon.supervisor import Mode, Plausibility, Supervisor
+from daemon.ticklog import TICK_DTYPE, TickStatus
 from mpc import Controller
 
 PERIOD_S = 0.01

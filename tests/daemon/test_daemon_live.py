@@ -23,7 +23,10 @@ import logging
 import math
 import os
 import random
+import signal
 import struct
+import subprocess
+import sys
 import time
 import tty
 from collections.abc import Awaitable, Callable
@@ -39,8 +42,9 @@ from daemon.actuators import ActuatorMap
 from daemon.app import Daemon
 from daemon.config import load_config
 from daemon.notify import Notifier
-from daemon.recorder import Recorder, read_tick_log
+from daemon.recorder import Recorder
 from daemon.signing import timestamp_of
+from daemon.ticklog import read_tick_log
 
 ROOT = Path(__file__).parents[2]
 CYCLES = int(os.environ.get("IHMPC_STOP_CYCLES", "200"))
@@ -143,48 +147,97 @@ def controller() -> Any:
     return load_controller(cfg)
 
 
-def _cycle(controller: Any, tmp: Path, k: int, rng: random.Random) -> tuple[int, int]:
-    """One start/stop; returns (ticks, set-points sent)."""
+# ============================================================================ live scripts
+Script = Callable[[_StandIn, Daemon], Awaitable[None]]
+
+
+def _live(
+    controller: Any,
+    tmp: Path,
+    script: Script,
+    *,
+    key: bytes | None = None,
+    peer_key: bytes | None = None,
+    recorder: Any = None,
+    setpoints: bool = False,
+    seed: int = 1,
+    **overrides: dict[str, Any],
+) -> tuple[Daemon, _StandIn, Path]:
+    """Run the daemon (signing with ``key``) against the stand-in (flooding; GCS set-points
+    with ``setpoints``; signing with ``peer_key``, default ``key``) while ``script`` runs, then
+    stop it; returns the daemon, the stand-in and the log folder."""
+    tmp.mkdir(parents=True, exist_ok=True)
     master, slave = os.openpty()
     tty.setraw(master)
     tty.setraw(slave)
     os.set_blocking(master, False)
-    log_dir = tmp / f"c{k}"
-    text = (ROOT / "configs" / "flying_platform.toml").read_text()
+    log_dir = tmp / "logs"
     cfg_path = tmp / "ihmpcd.toml"
-    cfg_path.write_text(text)
+    cfg_path.write_text((ROOT / "configs" / "flying_platform.toml").read_text())
+    mavlink = dict(overrides.pop("mavlink", {}))
+    if key is not None:
+        key_path = tmp / "mavlink.key"
+        key_path.write_bytes(key)
+        key_path.chmod(0o600)
+        mavlink["signing_key_file"] = "mavlink.key"  # relative to the config's folder
     cfg = load_config(cfg_path).with_overrides(
         link={"device": os.ttyname(slave)},
         recording={"log_dir": str(log_dir), "flush_period_s": 0.05},
-        mavlink={"request_streams": k % 2 == 0},
-        loop={"lockstep": k % 3 == 0},
+        mavlink=mavlink,
+        **overrides,
     )
     controller.reset()
-    daemon = Daemon(
-        cfg,
-        controller=controller,
-        actuators=ActuatorMap.for_model(controller.model),
-        notifier=Notifier.from_env({}),
-    )
+    stand_in = _StandIn(master, key if peer_key is None else peer_key, setpoints=setpoints)
+    with contextlib.ExitStack() as stack:
+        if recorder is not None:
+            stack.enter_context(pytest.MonkeyPatch.context()).setattr(
+                "daemon.app.Recorder", recorder
+            )
+        daemon = Daemon(
+            cfg,
+            controller=controller,
+            actuators=ActuatorMap.for_model(controller.model),
+            notifier=Notifier.from_env({}),
+        )
 
     async def go() -> None:
-        stand_in = asyncio.create_task(_StandIn(master).run(rng))
+        flood = asyncio.create_task(stand_in.run(random.Random(seed)))
         run = asyncio.create_task(daemon.run())
-        await asyncio.sleep(rng.choice([0.0, 0.001, rng.uniform(0.0, 0.4), rng.uniform(0.1, 0.4)]))
-        daemon.stop()
         try:
             async with asyncio.timeout(HANG_S):
+                await script(stand_in, daemon)
+                daemon.stop()
                 await run
+            stand_in.read()
         finally:
-            stand_in.cancel()
+            flood.cancel()
             with contextlib.suppress(asyncio.CancelledError):
-                await stand_in
+                await flood
 
     try:
         asyncio.run(go())
     finally:
         os.close(master)
         os.close(slave)
+    return daemon, stand_in, log_dir
+
+
+def _cycle(controller: Any, tmp: Path, k: int, rng: random.Random) -> tuple[int, int]:
+    """One start/stop at a random moment; returns (ticks, set-points sent)."""
+    delay = rng.choice([0.0, 0.001, rng.uniform(0.0, 0.4), rng.uniform(0.1, 0.4)])
+
+    async def script(s: _StandIn, d: Daemon) -> None:
+        await asyncio.sleep(delay)
+
+    _, _, log_dir = _live(
+        controller,
+        tmp / f"c{k}",
+        script,
+        setpoints=True,
+        seed=k,
+        mavlink={"request_streams": k % 2 == 0},
+        loop={"lockstep": k % 3 == 0},
+    )
     ticks = sorted(log_dir.glob("*.ihtl"))
     tlogs = sorted(log_dir.glob("*.tlog"))
     assert len(ticks) == 1 and len(tlogs) == 1
@@ -211,77 +264,6 @@ def test_hundreds_of_stops_under_traffic_end_cleanly(
     assert flown >= CYCLES // 10 and sent > 0 and ticks > sent
     print(f"{CYCLES} cycles: {ticks} ticks, {sent} set-points, {flown} cycles flew")
     assert not [r for r in caplog.records if "did not end" in r.getMessage()]
-
-
-# ============================================================================ live scripts
-Script = Callable[[_StandIn, Daemon], Awaitable[None]]
-
-
-def _live(
-    controller: Any,
-    tmp: Path,
-    script: Script,
-    *,
-    key: bytes | None = None,
-    peer_key: bytes | None = None,
-    recorder: Any = None,
-    **overrides: dict[str, Any],
-) -> tuple[Daemon, _StandIn, Path]:
-    """Run the daemon (signing with ``key``) against the stand-in (flooding, no set-points;
-    signing with ``peer_key``, default ``key``) while ``script`` runs."""
-    master, slave = os.openpty()
-    tty.setraw(master)
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    log_dir = tmp / "logs"
-    cfg_path = tmp / "ihmpcd.toml"
-    cfg_path.write_text((ROOT / "configs" / "flying_platform.toml").read_text())
-    mavlink = dict(overrides.pop("mavlink", {}))
-    if key is not None:
-        key_path = tmp / "mavlink.key"
-        key_path.write_bytes(key)
-        key_path.chmod(0o600)
-        mavlink["signing_key_file"] = "mavlink.key"  # relative to the config's folder
-    cfg = load_config(cfg_path).with_overrides(
-        link={"device": os.ttyname(slave)},
-        recording={"log_dir": str(log_dir), "flush_period_s": 0.05},
-        mavlink=mavlink,
-        **overrides,
-    )
-    controller.reset()
-    stand_in = _StandIn(master, key if peer_key is None else peer_key, setpoints=False)
-    with contextlib.ExitStack() as stack:
-        if recorder is not None:
-            stack.enter_context(pytest.MonkeyPatch.context()).setattr(
-                "daemon.app.Recorder", recorder
-            )
-        daemon = Daemon(
-            cfg,
-            controller=controller,
-            actuators=ActuatorMap.for_model(controller.model),
-            notifier=Notifier.from_env({}),
-        )
-
-    async def go() -> None:
-        flood = asyncio.create_task(stand_in.run(random.Random(1)))
-        run = asyncio.create_task(daemon.run())
-        try:
-            async with asyncio.timeout(HANG_S):
-                await script(stand_in, daemon)
-                daemon.stop()
-                await run
-            stand_in.read()
-        finally:
-            flood.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await flood
-
-    try:
-        asyncio.run(go())
-    finally:
-        os.close(master)
-        os.close(slave)
-    return daemon, stand_in, log_dir
 
 
 async def _until(pred: Callable[[], bool]) -> None:
@@ -360,3 +342,33 @@ def test_a_full_disk_is_announced_flagged_and_summarised(controller: Any, tmp_pa
     assert log.gaps == 0 and log.ignored_bytes == 0
     assert len(log.records) == h.records_written
     assert int(np.count_nonzero(np.diff(log.records["tick"].astype(np.int64)) > 1)) >= 1
+
+
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process has a SIGTERM handler installed (Linux ``/proc``, SigCgt mask)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_a_sigterm_during_start_up_is_a_clean_stop(tmp_path: Path) -> None:
+    """A SIGTERM while the daemon imports and builds its controller (about half a second)
+    used to kill it by the default action (exit −15)."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "daemon",
+        "--config",
+        str(ROOT / "configs" / "flying_platform.toml"),
+    ]
+    cmd += ["--device", str(tmp_path / "no-such-pty")]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, cwd=tmp_path)
+    deadline = time.monotonic() + HANG_S
+    while not _catches_sigterm(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.001)
+    proc.send_signal(signal.SIGTERM)  # as early as the handler is there: during the imports
+    _, err = proc.communicate(timeout=HANG_S)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    assert b"stopped during start-up" in err and b"Traceback" not in err

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon.recorder import TickLog, read_tick_log
 from daemon.supervisor import Mode
+from daemon.ticklog import TickLog, read_tick_log
 
 ROOT = Path(__file__).parents[2]
 CONFIG = ROOT / "configs" / "flying_platform.toml"

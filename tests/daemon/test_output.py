@@ -19,8 +19,8 @@ from daemon.config import CanConfig, MavlinkConfig
 from daemon.mavlink_role import MavlinkRole
 from daemon.memlink import MemoryLink
 from daemon.output import MavlinkOutput, Output
-from daemon.recorder import TICK_DTYPE
 from daemon.supervisor import Mode
+from daemon.ticklog import TICK_DTYPE
 from mpc.models.flying_platform import FlyingPlatform
 
 LIMIT = math.radians(12.0)

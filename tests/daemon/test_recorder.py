@@ -10,7 +10,8 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from daemon.recorder import RECORD_SIZE, Recorder, read_tick_log
+from daemon.recorder import Recorder
+from daemon.ticklog import RECORD_SIZE, read_tick_log
 
 
 def _record(rec: Recorder, n: int) -> None:
@@ -90,7 +91,7 @@ def test_disabled_is_noop() -> None:
 
 def test_old_format_tick_logs_still_read(tmp_path: Path) -> None:
     """A log written before the CAN status fields reads, CRCs and all."""
-    from daemon.recorder import CAN_STATUS_FIELDS, GOVERNOR_FIELDS, TICK_DTYPE
+    from daemon.ticklog import CAN_STATUS_FIELDS, GOVERNOR_FIELDS, TICK_DTYPE
 
     old_log = Path(__file__).parents[1] / "data" / "old_format" / "hover_before_can.ihtl"
     log = read_tick_log(old_log)

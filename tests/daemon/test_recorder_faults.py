@@ -27,14 +27,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from daemon.errors import DaemonError
-from daemon.recorder import (
-    MAGIC,
-    RECORD_SIZE,
-    TICK_DTYPE,
-    Recorder,
-    RecorderError,
-    read_tick_log,
-)
+from daemon.recorder import Recorder, RecorderError
+from daemon.ticklog import MAGIC, RECORD_SIZE, TICK_DTYPE, read_tick_log
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.recorder import read_tick_log
 from daemon.supervisor import Mode
+from daemon.ticklog import read_tick_log
 from ihmpc.cli import main
 
 pytestmark = pytest.mark.slow

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.recorder import CAN_STATUS_FIELDS, read_tick_log
+from daemon.ticklog import CAN_STATUS_FIELDS, read_tick_log
 from ihmpc.cli import main
 from ihmpc.replay import format_report, replay
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.recorder import read_tick_log
+from daemon.ticklog import read_tick_log
 from ihmpc.cli import main
 from ihmpc.fly import FlightError, FlightSpec, fly
 

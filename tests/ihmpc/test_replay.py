@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.recorder import MAGIC, read_tick_log
+from daemon.ticklog import MAGIC, read_tick_log
 from ihmpc.cli import main
 from ihmpc.replay import DEFAULT_TOLERANCE_N, recorded_ticks, replay
 
