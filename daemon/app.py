@@ -34,7 +34,7 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
-from daemon import realtime
+from daemon import px4_params, realtime
 from daemon.actuators import ActuatorMap
 from daemon.can.backend import CanBackend
 from daemon.config import DaemonConfig
@@ -146,6 +146,8 @@ class Daemon:
             on_written=lambda frame: self.mavlink.frame_written(frame),
         )
         ticker = self.ticker
+        self._estimator = StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep)
+        self._sim_anchor: tuple[float, int] | None = None
         self.mavlink = MavlinkRole(
             config=cfg.mavlink,
             link=self.transport,
@@ -160,7 +162,9 @@ class Daemon:
             clock=clock,
             signing=signing_from_config(cfg),
             # Lockstep: the simulator's clock is decoupled from ours (daemon.state).
-            estimator=StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep),
+            estimator=self._estimator,
+            unix_clock=self._lockstep_unix_s if self.lockstep else time.time,
+            on_params=self._on_autopilot_params,
         )
         self.estimator = self.mavlink.estimator
         self.supervisor = Supervisor.from_config(cfg.supervisor)
@@ -217,6 +221,7 @@ class Daemon:
             ("control", self.loop.run),
             ("heartbeat", role.heartbeat_loop),
             ("streams", role.streams_loop),
+            ("params", role.params_loop),
             ("timesync", role.timesync_loop),
             ("recorder", self._recorder_loop),
             ("status", self._status_loop),
@@ -281,6 +286,39 @@ class Daemon:
     def link_up(self, now_s: float) -> bool:
         """The device is open and the autopilot's HEARTBEAT is recent."""
         return self.mavlink.link_up(now_s)
+
+    def _on_autopilot_params(self, values: dict[str, float | int], missing: list[str]) -> None:
+        """The PX4 parameters read: log them; a disagreement is a WARNING and a STATUSTEXT."""
+        shown = ", ".join(f"{k} {v:g}" for k, v in values.items())
+        logger.info(
+            "autopilot parameters: %s%s",
+            shown or "none",
+            f" (no answer: {', '.join(missing)})" if missing else "",
+        )
+        for f in px4_params.check(
+            values,
+            hold_max_s=self.cfg.supervisor.hold_max_s,
+            autopilot_system_id=self.cfg.mavlink.autopilot_system_id,
+        ):
+            logger.warning("%s", f.text)
+            self.mavlink.send_statustext(4, "ihmpcd: " + f.short)
+
+    def _lockstep_unix_s(self) -> float:
+        """The .tlog's clock in lockstep: the simulation's, as wall time.
+
+        In lockstep the simulator's time runs as fast as we answer, so wall-clock stamps would
+        squeeze a 5 s flight into the second it took (log tools then show 1 s of OFFBOARD).
+        From the first state on, a frame is stamped with the wall time of that first state plus
+        the autopilot time elapsed since it (the newest state's ``time_usec``); before it, with
+        the wall clock.
+        """
+        st = self._estimator.latest
+        if st is None:
+            return time.time()
+        if self._sim_anchor is None:
+            self._sim_anchor = (time.time(), st.time_boot_us)
+        unix0, boot0_us = self._sim_anchor
+        return unix0 + (st.time_boot_us - boot0_us) * 1e-6
 
     def healthy(self, now_s: float) -> bool:
         """The loop ticks (last tick within 5 periods) and is not in FAILSAFE."""

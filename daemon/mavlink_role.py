@@ -19,7 +19,10 @@ Incoming, from the configured autopilot system/component only:
   (``custom_mode`` bits 16–23); the first after a silence longer than ``link_timeout_s``
   asks for the streams;
 * COMMAND_ACK completes the pending :meth:`MavlinkRole.command`;
-* TIMESYNC: a request (``tc1 = 0``) is answered, the answer to our own gives the RTT.
+* TIMESYNC: a request (``tc1 = 0``) is answered, the answer to our own gives the RTT;
+* PARAM_VALUE: the PX4 parameters the daemon's safety depends on
+  (:mod:`daemon.px4_params`), read by :meth:`~MavlinkRole.params_loop` on link-up and after a
+  reboot and handed to ``on_params``.
 
 SET_POSITION_TARGET_LOCAL_NED addressed to us from a trusted source (``[mavlink]
 setpoint_sources``: by default the GCS 255/190 and the autopilot) is handed to
@@ -32,8 +35,8 @@ frames the signing policy accepts reach any of the above: a set-point must be va
 *and* come from a trusted source.
 
 Background loops (run each as a named task): :meth:`~MavlinkRole.heartbeat_loop`,
-:meth:`~MavlinkRole.streams_loop`, :meth:`~MavlinkRole.timesync_loop`,
-:meth:`~MavlinkRole.offboard_loop`.
+:meth:`~MavlinkRole.streams_loop`, :meth:`~MavlinkRole.params_loop`,
+:meth:`~MavlinkRole.timesync_loop`, :meth:`~MavlinkRole.offboard_loop`.
 
 One class of ~450 lines (a third of it docstrings), not several: every part shares the
 codec's sequence numbers, the link state and the pending commands.
@@ -56,6 +59,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from daemon.codec import CodecCounters, MavlinkCodec
 from daemon.config import MavlinkConfig, OffboardConfig
 from daemon.core import POSITION_TARGET_YAW_IGNORE
+from daemon.px4_params import ParamReader
 from daemon.signing import Signing
 from daemon.state import (
     MSG_ATTITUDE_QUATERNION,
@@ -90,6 +94,10 @@ _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 _TIMESYNC = mavlink.MAVLINK_MSG_ID_TIMESYNC
 _POSITION_TARGET = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
+
+#: ``on_params(values, missing)``: the parameters read (decoded) and those that never answered.
+ParamsCallback = Callable[[dict[str, float | int], list[str]], None]
 
 #: ``on_position_target(position_ned_m, yaw_rad, coordinate_frame, type_mask)``; yaw None
 #: when YAW_IGNORE is set. Nothing is checked: the frame, the mask and finiteness are the
@@ -172,6 +180,8 @@ class MavlinkRole:
         ``await sleep(delay_s)`` in the loops (a test passes a fake one).
     signing : Signing, optional
         MAVLink 2 signing (sign all we send, accept what its policy accepts); default: off.
+    on_params : callable, optional
+        See :data:`ParamsCallback`; called by :meth:`params_loop` after each read.
     """
 
     def __init__(
@@ -193,6 +203,7 @@ class MavlinkRole:
         unix_clock: Callable[[], float] = time.time,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
         signing: Signing | None = None,
+        on_params: ParamsCallback | None = None,
     ) -> None:
         if not link_timeout_s > 0.0:
             raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
@@ -239,6 +250,10 @@ class MavlinkRole:
         self.autopilot_main_mode = -1
         self._reboots_seen = estimator.reboots
         self._streams_wanted = asyncio.Event()
+        self._params_wanted = asyncio.Event()
+        self._params_read = asyncio.Event()
+        self.params = ParamReader()
+        self._on_params = on_params
         self._pending: dict[int, asyncio.Future[int]] = {}
         self.stream_results: dict[int, CommandResult] = {}
         self.rtt_s = math.nan
@@ -311,6 +326,7 @@ class MavlinkRole:
                         if est.reboots != self._reboots_seen:
                             self._reboots_seen = est.reboots
                             self._streams_wanted.set()
+                            self._params_wanted.set()
                 elif mid == _HEARTBEAT:
                     self._on_heartbeat(m, t_rx_s)
                 elif mid == _COMMAND_ACK:
@@ -319,6 +335,8 @@ class MavlinkRole:
                         fut.set_result(int(m.result))
                 elif mid == _TIMESYNC:
                     self._on_timesync(m)
+                elif mid == _PARAM_VALUE:
+                    self._on_param_value(m)
             if mid == _POSITION_TARGET:
                 self._on_position_target_msg(m)
         if new_state:
@@ -340,10 +358,16 @@ class MavlinkRole:
             # A silence: the autopilot may have rebooted, so its clock may restart.
             self.estimator.heartbeat_gap()
             self._streams_wanted.set()
+            self._params_wanted.set()
         self._hb_lost = False
         self._hb_rx_s = t_rx_s
         self.autopilot_armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.autopilot_main_mode = (int(m.custom_mode) >> 16) & 0xFF
+
+    def _on_param_value(self, m: Any) -> None:
+        wanted = self.params.on_param_value(m.param_id, m.param_value, m.param_type)
+        if wanted and not self.params.missing():
+            self._params_read.set()
 
     def _on_timesync(self, m: Any) -> None:
         if m.tc1 == 0:  # a request from the autopilot: answer with our clock
@@ -496,6 +520,30 @@ class MavlinkRole:
                         "no ACK" if res.result is None else f"result {res.result}",
                         res.attempts,
                     )
+
+    async def params_loop(self) -> None:
+        """PARAM_REQUEST_READ of :data:`daemon.px4_params.WANTED` on link-up and after a reboot,
+        each unanswered name re-asked ``command_retries`` times, then ``on_params``."""
+        if self._on_params is None:
+            return
+        while True:
+            await self._params_wanted.wait()
+            self._params_wanted.clear()
+            self.params.reset()
+            self._params_read.clear()
+            for _ in range(self.config.command_retries + 1):
+                for name in self.params.missing():
+                    self.send(
+                        self.codec.mav.param_request_read_encode(*self.autopilot, name.encode(), -1)
+                    )
+                try:
+                    async with asyncio.timeout(self.config.command_timeout_s):
+                        await self._params_read.wait()
+                except TimeoutError:
+                    pass
+                if not self.params.missing():
+                    break
+            self._on_params(dict(self.params.values), self.params.missing())
 
     async def timesync_loop(self) -> None:
         """A TIMESYNC request every ``timesync_period_s`` while the device is open."""

@@ -122,7 +122,8 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
     ours = (cfg.mavlink.autopilot_system_id, cfg.mavlink.component_id)
     # The daemon's estimator mode: lockstep takes repeated states (daemon.state), so a lockstep
     # flight's .tlog replays only with it; the config or the tick log beside the .tlog says.
-    estimator = StateEstimator(cfg.mavlink.state_source, lockstep=_lockstep(path, cfg))
+    lockstep = _lockstep(path, cfg)
+    estimator = StateEstimator(cfg.mavlink.state_source, lockstep=lockstep)
     # Per output tick: (time_usec s, unix s, state or None, pending requests, last heartbeat
     # unix s, u).
     raw: list[tuple[float, float, Any, list[Any], float, FloatArray]] = []
@@ -162,9 +163,15 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
                 group0 = None
     if not raw:
         raise ReplayError(f"{path}: no SET_ACTUATOR_CONTROL_TARGET from the daemon")
-    # Unix time − monotonic time: the setpoint frames are stamped when written, just after
-    # their tick started, so the smallest difference is the closest to the true offset.
-    offset = float(np.min(np.array([r[1] for r in raw]) - np.array([r[0] for r in raw])))
+    if lockstep:
+        # A lockstep daemon stamps its .tlog on the simulation's clock (daemon.app): the ticks
+        # are placed by those stamps, on which a state and the set-point answering it coincide.
+        raw = [(r[1], *r[1:]) for r in raw]
+        offset = 0.0
+    else:
+        # Unix time − monotonic time: the setpoint frames are stamped when written, just after
+        # their tick started, so the smallest difference is the closest to the true offset.
+        offset = float(np.min(np.array([r[1] for r in raw]) - np.array([r[0] for r in raw])))
     # The ticks the daemon sent, one silent tick before the first (the supervisor needs one
     # step to WAIT_STATE before the one to ACTIVE), and silent ones on the tick grid wherever
     # the last state had gone stale (FAILSAFE, a dropout), so that the supervisor sees the

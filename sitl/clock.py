@@ -31,6 +31,8 @@ import select
 import time
 from collections.abc import Callable
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from sitl.link import PtyLink
 from sitl.sim import Simulation
 
@@ -210,12 +212,30 @@ class LockstepRunner(_Runner):
         self._write_can()
         return complete
 
+    def _repack(self, frames: bytes) -> bytes:
+        """The messages of ``frames`` framed again by their sender's codec (PX4 or GCS)."""
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        codecs = {
+            (c.mav.srcSystem, c.mav.srcComponent): c for c in (self.sim.codec, self.sim.gcs_codec)
+        }
+        out = bytearray()
+        for msg in parser.parse_buffer(frames) or []:
+            if msg.get_type() in ("BAD_DATA", "UNKNOWN"):
+                continue
+            codec = codecs.get((msg.get_srcSystem(), msg.get_srcComponent()))
+            if codec is not None:
+                out += codec.pack(msg)
+        return bytes(out)
+
     def _wait_for_setpoint(self, timeout_s: float, resend: bytes | None) -> bool:
         """Serve the link until a complete setpoint is in or ``timeout_s`` (wall) has passed.
 
-        While waiting for the very first setpoint, ``resend`` (the t = 0 frames) is written
+        While waiting for the very first setpoint, the t = 0 messages in ``resend`` are sent
         again every ``[lockstep] timeout_s``, for a companion that opened the port late and
-        missed them; a companion recognises the repeats by their unchanged timestamps.
+        missed them: the same messages (a companion recognises the repeats by their unchanged
+        timestamps) in new frames, with the next sequence numbers (and fresh signatures), so
+        that log tools see no loss and no replay.
         """
         deadline = time.monotonic() + timeout_s
         resend_every_s = self.sim.config.lockstep.timeout_s
@@ -226,7 +246,7 @@ class LockstepRunner(_Runner):
             if now >= deadline:
                 return False
             if resend is not None and now - last_sent >= resend_every_s:
-                self.link.write(resend)
+                self.link.write(self._repack(resend))
                 last_sent = now
             wait = min(deadline - now, resend_every_s - (now - last_sent))
             if _wait_readable(self._fds(), wait):

@@ -75,6 +75,8 @@ class _StandIn:
         if key is not None:
             self.rx.signing.secret_key = key
         self.received: list[Any] = []
+        #: PARAM_REQUEST_READ answers, REAL32 (as PX4's COM_OF_LOSS_T); others unanswered.
+        self.params: dict[str, float] = {}
 
     def _write(self, mav: Any, msg: Any) -> bytes:
         frame = bytes(msg.pack(mav))
@@ -100,6 +102,11 @@ class _StandIn:
             for m in self.rx.parse_buffer(data) or []:
                 if m.get_type() != "BAD_DATA":
                     self.received.append(m)
+                if m.get_type() == "PARAM_REQUEST_READ" and m.param_id in self.params:
+                    value = self.params[m.param_id]
+                    self._write(
+                        self.ap, self.ap.param_value_encode(m.param_id.encode(), value, 9, 1, 0)
+                    )
 
     def texts(self) -> list[str]:
         return [m.text for m in self.received if m.get_type() == "STATUSTEXT"]
@@ -372,3 +379,18 @@ def test_a_sigterm_during_start_up_is_a_clean_stop(tmp_path: Path) -> None:
     _, err = proc.communicate(timeout=HANG_S)
     assert proc.returncode == 0, err.decode()[-2000:]
     assert b"stopped during start-up" in err and b"Traceback" not in err
+
+
+def test_a_px4_offboard_timeout_longer_than_the_hold_limit_is_warned(
+    controller: Any, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="daemon.app")
+
+    async def script(s: _StandIn, d: Daemon) -> None:
+        s.params["COM_OF_LOSS_T"] = 1.0  # PX4's default
+        await _until(lambda: any("COM_OF_LOSS_T" in t for t in s.texts()))
+
+    _live(controller, tmp_path, script)
+    lines = [r.getMessage() for r in caplog.records]
+    assert any("autopilot parameters: COM_OF_LOSS_T 1" in m for m in lines)
+    assert any("set COM_OF_LOSS_T <= 0.3" in m for m in lines)
