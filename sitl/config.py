@@ -153,6 +153,14 @@ DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
     "LOCAL_POSITION_NED": 30.0,
     "TIMESYNC": 10.0,
     "ACTUATOR_OUTPUT_STATUS": 10.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "SYSTEM_TIME": 1.0,
+    "BATTERY_STATUS": 1.0,
+    "ESTIMATOR_STATUS": 1.0,
+    "VFR_HUD": 4.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "HOME_POSITION": 0.5,
+    "AUTOPILOT_VERSION": 0.0,
 }
 
 
@@ -165,6 +173,30 @@ class Px4Config:
     offboard_min_rate_hz: float = field(2.0, _POSITIVE, "... with no longer gap than 1 / this")
     land_descent_m_s: float = field(0.5, _POSITIVE, "failsafe / AUTO_LAND descent, m/s")
     disarm_after_land_s: float = field(2.0, _NON_NEGATIVE, "COM_DISARM_LAND, s")
+    takeoff_alt_m: float = field(
+        2.5, number(0.0, 100.0, open_lo=True), "MIS_TAKEOFF_ALT: takeoff height above home, m"
+    )
+    takeoff_speed_m_s: float = field(
+        1.5, number(0.0, 3.0, open_lo=True), "MPC_TKO_SPEED: takeoff climb rate, m/s"
+    )
+    xy_cruise_m_s: float = field(
+        0.5, number(0.0, 1.0, open_lo=True), "horizontal speed of repositions and returns, m/s"
+    )
+    z_vel_max_up_m_s: float = field(
+        3.0, number(0.0, 3.0, open_lo=True), "MPC_Z_VEL_MAX_UP: climb rate of repositions, m/s"
+    )
+    z_vel_max_dn_m_s: float = field(
+        1.0, number(0.0, 3.0, open_lo=True), "MPC_Z_VEL_MAX_DN: descent rate of repositions, m/s"
+    )
+    origin_lat_deg: float = field(
+        47.397742, number(-89.0, 89.0), "latitude of the local frame's origin, degrees"
+    )
+    origin_lon_deg: float = field(
+        8.545594, number(-180.0, 180.0), "longitude of the local frame's origin, degrees"
+    )
+    origin_alt_m: float = field(
+        488.0, number(-500.0, 9000.0), "altitude AMSL of the local frame's origin, m"
+    )
     stream_rates_hz: dict[str, float] = field(
         check=table_of(
             number(0.0, 10_000.0), keys=DEFAULT_STREAM_RATES_HZ, defaults=DEFAULT_STREAM_RATES_HZ

@@ -25,11 +25,12 @@ from sitl.config import SitlConfig
 from sitl.hold import HoldController
 from sitl.link import LinkStats, UartRx, UartTx
 from sitl.modes import FlightMode
+from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer
 from sitl.plant import NO_DISTURBANCE, Disturbance, Plant
 from sitl.px4 import Px4Emulator
 from sitl.scenarios import Scenario, SetpointEvent
 from sitl.sensors import SensorModel, StateEstimate
-from sitl.telemetry import TelemetryContext, build_message
+from sitl.telemetry import BatteryModel, TelemetryContext, build_message
 from sitl.truthlog import TruthLog
 
 if TYPE_CHECKING:
@@ -125,7 +126,18 @@ class Simulation:
             hold_position_ned_m=x0[0:3],
             system_id=PX4_SYSTEM_ID,
             component_id=PX4_COMPONENT_ID,
+            ground_z_ned_m=config.physics.ground_z_ned_m,
+            landed=not start.airborne,
+            params=ParamServer.from_px4_config(
+                config.px4,
+                link=config.link,
+                system_id=PX4_SYSTEM_ID,
+                component_id=PX4_COMPONENT_ID,
+                # A signed PARAM_VALUE carries 13 more bytes: the pacing counts them.
+                frame_bytes=PARAM_VALUE_FRAME_BYTES + (13 if signing_key is not None else 0),
+            ),
         )
+        self.battery = BatteryModel(hover_thrust_n=model.hover_thrust_n)
         if not start.airborne:
             self.plant.set_actuators(np.zeros(9))
             self.plant.on_ground = True
@@ -260,6 +272,7 @@ class Simulation:
             self._was_force = force_now
         self._disturbance = disturbance
         self.plant.step(self.dt_s, disturbance)
+        self.battery.step(self.dt_s, self.plant.actuators[:3], self.px4.armed)
         self.step_index += 1
         t = self.time_s
         self.estimate = self.sensors.sample(t, self.plant.state)
@@ -282,17 +295,9 @@ class Simulation:
         elif px4.mode is FlightMode.OFFBOARD:
             self.plant.command(*px4.offboard_actuators())
         else:
-            ref = px4.hold.position_ned_m.copy()
-            vel = np.zeros(3)
-            if px4.mode is FlightMode.AUTO_LAND:
-                descent = self.config.px4.land_descent_m_s
-                ref[2] = min(
-                    self.config.physics.ground_z_ned_m + 0.1,
-                    ref[2] + descent * (self.time_s - px4.hold.since_s),
-                )
-                vel[2] = descent
+            ref, vel, acc, yaw = px4.setpoint(self.time_s)
             est = self.estimate.as_state()
-            self.plant.command(*self.hold.actuators(est, ref, vel, px4.hold.yaw_rad))
+            self.plant.command(*self.hold.actuators(est, ref, vel, yaw, acc))
 
     # ------------------------------------------------------------------ transmit
     def _submit(self, msg: mavlink2.MAVLink_message, now: float, codec: MavlinkCodec) -> None:
@@ -307,6 +312,10 @@ class Simulation:
 
     def _submit_replies(self, now: float) -> None:
         for msg in self.px4.take_replies():
+            self._submit(msg, now, self.codec)
+        # A parameter list goes out as PX4 sends it: a few at a time, while the UART has room.
+        free = self.config.link.tx_buffer_bytes - math.ceil(self.uart_tx.backlog_bytes(now))
+        for msg in self.px4.poll_params(now, tx_free_bytes=free):
             self._submit(msg, now, self.codec)
         for event in self.px4.take_events():
             self._event(event.time_s, event.name, event.detail)
@@ -327,6 +336,12 @@ class Simulation:
             controls_group1=g1,
             errors_comm=cs.rx_bad_data + cs.rx_unknown + self.px4.stats.setpoints_nonfinite,
             drop_rate_comm_pct=100.0 * ls.tx_dropped_frames / max(1, ls.tx_frames),
+            landed_state=self.px4.landed_state,
+            prearm_ok=self.px4.prearm_ok,
+            home_position_ned_m=self.px4.home_position_ned_m,
+            home_yaw_rad=self.px4.home_yaw_rad,
+            origin=self.px4.origin,
+            battery=self.battery.state(),
         )
 
     def _emit(self, now: float) -> None:
@@ -342,7 +357,11 @@ class Simulation:
                 self.estimate = dataclasses.replace(self.estimate, specific_force_frd_m_s2=accel)
             ctx = self._context(now)
             for name in names:
-                msg = build_message(name, self.estimate, ctx, self.config.sensors)
+                try:
+                    msg = build_message(name, self.estimate, ctx, self.config.sensors)
+                except Exception:  # never expected (tests count these); never fatal either
+                    self.px4.note_failure(f"building {name}", now)
+                    continue
                 self._submit(msg, now, self.codec)
         self._emit_setpoint(now)
 

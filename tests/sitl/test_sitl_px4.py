@@ -10,7 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.codec import MavlinkCodec
 from sitl.config import Px4Config
-from sitl.modes import FlightMode
+from sitl.modes import FlightMode, heartbeat_base_mode
 from sitl.px4 import Px4Emulator
 from sitl.streams import StreamScheduler
 
@@ -128,7 +128,9 @@ def test_other_commands() -> None:
     px4 = _px4()
     assert _command(px4, 0.0, 511, 331.0, 10_000.0) == mavlink2.MAV_RESULT_ACCEPTED
     assert px4.streams.interval_s("ODOMETRY") == pytest.approx(0.01)
-    assert _command(px4, 0.0, 511, 12345.0, 10_000.0) == mavlink2.MAV_RESULT_DENIED
+    # PX4's set_message_interval fails for a message it does not have: MAV_RESULT_FAILED
+    assert _command(px4, 0.0, 511, 12345.0, 10_000.0) == mavlink2.MAV_RESULT_FAILED
+    assert _command(px4, 0.0, 511, 0.0, 10_000.0) == mavlink2.MAV_RESULT_FAILED  # HEARTBEAT
     assert _command(px4, 0.0, 512, 0.0) == mavlink2.MAV_RESULT_ACCEPTED
     assert px4.take_requested() == ["HEARTBEAT"]
     assert _command(px4, 0.0, 246, 1.0) == mavlink2.MAV_RESULT_UNSUPPORTED
@@ -148,6 +150,18 @@ def test_heartbeat_custom_mode_bits() -> None:
     assert FlightMode.OFFBOARD.custom_mode == 6 << 16
     assert FlightMode.AUTO_LOITER.custom_mode == (4 << 16) | (3 << 24)
     assert FlightMode.AUTO_LAND.custom_mode == (4 << 16) | (6 << 24)
+    assert FlightMode.AUTO_TAKEOFF.custom_mode == (4 << 16) | (2 << 24)
+    assert FlightMode.AUTO_RTL.custom_mode == (4 << 16) | (5 << 24)
+    assert FlightMode.POSCTL.custom_mode == 3 << 16
+    assert FlightMode.from_main_sub(4, 4) is None  # AUTO_MISSION: not flown
+    assert FlightMode.from_main_sub(6, 17) is FlightMode.OFFBOARD  # sub mode only counts in AUTO
+    posctl = heartbeat_base_mode(FlightMode.POSCTL, armed=True)
+    assert posctl & mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+    assert posctl & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert not posctl & mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+    assert (
+        heartbeat_base_mode(FlightMode.OFFBOARD, armed=False) & mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+    )
 
 
 def test_stream_scheduler_rates() -> None:
