@@ -146,7 +146,7 @@ class Daemon:
             on_written=lambda frame: self.mavlink.frame_written(frame),
         )
         ticker = self.ticker
-        self._estimator = StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep)
+        self.estimator = StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep)
         self._sim_anchor: tuple[float, int] | None = None
         self.mavlink = MavlinkRole(
             config=cfg.mavlink,
@@ -162,11 +162,10 @@ class Daemon:
             clock=clock,
             signing=signing_from_config(cfg),
             # Lockstep: the simulator's clock is decoupled from ours (daemon.state).
-            estimator=self._estimator,
+            estimator=self.estimator,
             unix_clock=self._lockstep_unix_s if self.lockstep else time.time,
             on_params=self._on_autopilot_params,
         )
-        self.estimator = self.mavlink.estimator
         self.supervisor = Supervisor.from_config(cfg.supervisor)
         self.core = ControlCore(
             controller=controller,
@@ -312,7 +311,7 @@ class Daemon:
         the autopilot time elapsed since it (the newest state's ``time_usec``); before it, with
         the wall clock.
         """
-        st = self._estimator.latest
+        st = self.estimator.latest
         if st is None:
             return time.time()
         if self._sim_anchor is None:

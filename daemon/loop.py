@@ -31,6 +31,11 @@ _SEVERITY = {Mode.WAIT_LINK: 5, Mode.WAIT_STATE: 5, Mode.ACTIVE: 6, Mode.HOLD: 4
 """STATUSTEXT severity per mode: NOTICE, INFO (ACTIVE), WARNING (HOLD), CRITICAL (FAILSAFE)."""
 
 
+def _with_suffix(text: str, suffix: str) -> str:
+    """``text`` cut so that ``suffix`` (a limiter's suppressed count) still fits a STATUSTEXT."""
+    return text[: 50 - len(suffix)] + suffix
+
+
 class _Window:
     """Per-status-period timing statistics of the tick (no allocation per tick)."""
 
@@ -202,7 +207,7 @@ class ControlLoop:
         came = f"{old.name} -> " if old is not None else "now "
         logger.log(level, "supervisor %s%s: %s%s", came, mode.name, reason, extra)
         text = f"ihmpcd {mode.name}: {reason}"
-        self._statustext(_SEVERITY[mode], text[: 50 - len(extra)] + extra)
+        self._statustext(_SEVERITY[mode], _with_suffix(text, extra))
 
     def _on_transition(self, tr: Transition) -> None:
         self.transitions.append(tr)
@@ -238,12 +243,12 @@ class ControlLoop:
         if why is not None:
             logger.warning("set-point refused: %s%s", why, extra)
             text = f"ihmpcd: setpoint refused: {why}"
-            self._statustext(4, text[: 50 - len(extra)] + extra)
+            self._statustext(4, _with_suffix(text, extra))
         else:
             pos = core.setpoint.position_ned_m
             logger.info("new set-point %s yaw %.3f rad%s", pos, core.setpoint.yaw_rad, extra)
             text = f"ihmpcd: setpoint {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f}"
-            self._statustext(6, text[: 50 - len(extra)] + extra)
+            self._statustext(6, _with_suffix(text, extra))
 
     def window_line(self, period_s: float) -> str:
         """The status period's figures (set-point rate, ticks, lateness, compute, solve)."""

@@ -325,8 +325,7 @@ class MavlinkRole:
                         new_state = True
                         if est.reboots != self._reboots_seen:
                             self._reboots_seen = est.reboots
-                            self._streams_wanted.set()
-                            self._params_wanted.set()
+                            self._ask_autopilot()
                 elif mid == _HEARTBEAT:
                     self._on_heartbeat(m, t_rx_s)
                 elif mid == _COMMAND_ACK:
@@ -357,12 +356,16 @@ class MavlinkRole:
                 logger.info("autopilot %d/%d heartbeat: link up", *self.autopilot)
             # A silence: the autopilot may have rebooted, so its clock may restart.
             self.estimator.heartbeat_gap()
-            self._streams_wanted.set()
-            self._params_wanted.set()
+            self._ask_autopilot()
         self._hb_lost = False
         self._hb_rx_s = t_rx_s
         self.autopilot_armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.autopilot_main_mode = (int(m.custom_mode) >> 16) & 0xFF
+
+    def _ask_autopilot(self) -> None:
+        """Link up or a reboot: the streams and the parameters are to be asked for again."""
+        self._streams_wanted.set()
+        self._params_wanted.set()
 
     def _on_param_value(self, m: Any) -> None:
         wanted = self.params.on_param_value(m.param_id, m.param_value, m.param_type)
