@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -44,7 +45,7 @@ from daemon.mavlink_role import MavlinkRole
 from daemon.notify import Notifier
 from daemon.output import MavlinkOutput, Output
 from daemon.recorder import Recorder
-from daemon.scheduler import LockstepTicker, make_ticker
+from daemon.scheduler import LockstepTicker, SimClock, make_ticker
 from daemon.signing import Signing, load_key
 from daemon.state import StateEstimator
 from daemon.supervisor import Mode, Plausibility, Supervisor
@@ -52,6 +53,15 @@ from daemon.ticklog import STATUS_CODES
 from daemon.transport import SerialTransport
 
 logger = logging.getLogger(__name__)
+
+
+def _config_text(path: object) -> str | None:
+    """The configuration file's text for the tick log's header (None: unreadable)."""
+    try:
+        return Path(str(path)).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+
 
 #: Longest wait for the tasks to end once cancelled, s.
 STOP_TIMEOUT_S = 1.0
@@ -112,14 +122,15 @@ class Daemon:
         self.cfg = cfg
         self.actuators = actuators
         self.notifier = notifier if notifier is not None else Notifier.from_env()
-        self.clock = clock
         self.period_s = cfg.loop.period_s or float(controller.period_s)
         self.lockstep = cfg.loop.lockstep
-        self.ticker = make_ticker(
-            lockstep=self.lockstep,
-            period_s=self.period_s,
-            state_stale_s=cfg.supervisor.state_stale_s,
-        )
+        # Lockstep: the daemon's clock is the simulator's (daemon.scheduler.SimClock); the
+        # wall clock still measures compute time and latency.
+        self.wall_clock = clock
+        self.sim_clock = SimClock(clock()) if self.lockstep else None
+        self.clock: Callable[[], float] = clock if self.sim_clock is None else self.sim_clock
+        clock = self.clock
+        self.ticker = make_ticker(lockstep=self.lockstep, period_s=self.period_s, clock=clock)
         self.recorder = Recorder(
             cfg.recording.log_dir or None,
             tick_log=cfg.recording.tick_log,
@@ -131,6 +142,7 @@ class Daemon:
                 "mode_names": [m.name for m in Mode],
                 "status_names": {v: k for k, v in STATUS_CODES.items()},
                 "config": str(cfg.path),
+                "config_text": _config_text(cfg.path),
                 "device": cfg.link.device,
                 "output": cfg.output.backend,
             },
@@ -147,7 +159,8 @@ class Daemon:
         )
         ticker = self.ticker
         self.estimator = StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep)
-        self._sim_anchor: tuple[float, int] | None = None
+        self._sim_anchor: tuple[float, float] | None = None
+        self._state_wall_rx_s = math.nan
         self.mavlink = MavlinkRole(
             config=cfg.mavlink,
             link=self.transport,
@@ -165,6 +178,9 @@ class Daemon:
             estimator=self.estimator,
             unix_clock=self._lockstep_unix_s if self.lockstep else time.time,
             on_params=self._on_autopilot_params,
+            sim_clock=self.sim_clock,
+            on_beacon=ticker.beacon if isinstance(ticker, LockstepTicker) else None,
+            on_state_wall=self._note_state_wall,
         )
         self.supervisor = Supervisor.from_config(cfg.supervisor)
         self.core = ControlCore(
@@ -177,7 +193,9 @@ class Daemon:
         self.can: CanBackend | None = None
         self.output: Output
         if cfg.output.backend == "can":
-            self.can = CanBackend.for_actuators(cfg.can, actuators, start_s=clock())
+            self.can = CanBackend.for_actuators(
+                cfg.can, actuators, start_s=clock(), clock=self.sim_clock
+            )
             self.output = self.can
         else:
             self.output = MavlinkOutput(actuators, self.mavlink.send_actuator_targets)
@@ -193,6 +211,9 @@ class Daemon:
             send_statustext=self.mavlink.send_statustext,
             clock=clock,
             period_s=self.period_s,
+            perf_clock=self.wall_clock,
+            state_wall_rx_s=(lambda: self._state_wall_rx_s) if self.lockstep else None,
+            lockstep_ack=self.mavlink.send_lockstep_ack if self.lockstep else None,
         )
         self._stop = asyncio.Event()
         self.realtime_report: list[str] = []
@@ -302,22 +323,21 @@ class Daemon:
             logger.warning("%s", f.text)
             self.mavlink.send_statustext(4, "ihmpcd: " + f.short)
 
+    def _note_state_wall(self, t_wall_s: float) -> None:
+        self._state_wall_rx_s = t_wall_s
+
     def _lockstep_unix_s(self) -> float:
         """The .tlog's clock in lockstep: the simulation's, as wall time.
 
         In lockstep the simulator's time runs as fast as we answer, so wall-clock stamps would
         squeeze a 5 s flight into the second it took (log tools then show 1 s of OFFBOARD).
-        From the first state on, a frame is stamped with the wall time of that first state plus
-        the autopilot time elapsed since it (the newest state's ``time_usec``); before it, with
-        the wall clock.
+        A frame is stamped with the wall time at start plus the simulator time elapsed since.
         """
-        st = self.estimator.latest
-        if st is None:
-            return time.time()
+        assert self.sim_clock is not None
         if self._sim_anchor is None:
-            self._sim_anchor = (time.time(), st.time_boot_us)
-        unix0, boot0_us = self._sim_anchor
-        return unix0 + (st.time_boot_us - boot0_us) * 1e-6
+            self._sim_anchor = (time.time(), self.sim_clock())
+        unix0, sim0_s = self._sim_anchor
+        return unix0 + (self.sim_clock() - sim0_s)
 
     def healthy(self, now_s: float) -> bool:
         """The loop ticks (last tick within 5 periods) and is not in FAILSAFE."""

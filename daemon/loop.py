@@ -6,6 +6,14 @@ through the :class:`daemon.output.Output` (or lets the output run its FAILSAFE),
 tick record (timing, sent, latency, the output's status) and commits it, announces supervisor
 transitions (log line and STATUSTEXT, through a token bucket), pings the systemd watchdog only
 for an on-time tick, and keeps the status period's statistics.
+
+Every supervisor transition, estimator reset and set-point change also goes to the recorder's
+events file with its reason; a transition within :data:`RESET_CAUSE_S` after an estimator reset
+names it (the step the reset made is the likely cause).
+
+In lockstep the loop's clock is the simulator's (:class:`daemon.scheduler.SimClock`), so compute
+time and latency are measured on ``perf_clock`` (the wall clock) instead, and a tick that sends
+no setpoint is acknowledged (``lockstep_ack``) so that the simulator steps on.
 """
 
 from __future__ import annotations
@@ -22,13 +30,17 @@ from daemon.notify import Notifier
 from daemon.output import Output
 from daemon.recorder import Recorder
 from daemon.scheduler import DeadlineScheduler, LockstepTicker, TickTiming
-from daemon.state import StateEstimator, state_vector
+from daemon.state import EstimatorReset, StateEstimator, state_vector
 from daemon.supervisor import EventLimiter, Mode, Transition
 
 logger = logging.getLogger(__name__)
 
 _SEVERITY = {Mode.WAIT_LINK: 5, Mode.WAIT_STATE: 5, Mode.ACTIVE: 6, Mode.HOLD: 4, Mode.FAILSAFE: 2}
 """STATUSTEXT severity per mode: NOTICE, INFO (ACTIVE), WARNING (HOLD), CRITICAL (FAILSAFE)."""
+
+
+RESET_CAUSE_S = 1.0
+"""A transition this soon after an estimator reset names the reset as its likely cause, s."""
 
 
 def _with_suffix(text: str, suffix: str) -> str:
@@ -73,6 +85,12 @@ class ControlLoop:
         Monotonic clock, s.
     period_s : float
         Tick period, s (on time: compute shorter than it).
+    perf_clock : callable, optional
+        Wall clock for compute time and latency, s (default: ``clock``).
+    state_wall_rx_s : callable, optional
+        With ``perf_clock``: the wall receive time of the newest state, s (for the latency).
+    lockstep_ack : callable, optional
+        ``lockstep_ack(tick, now_s)`` after a tick that sent no setpoint (lockstep).
     """
 
     def __init__(
@@ -89,8 +107,16 @@ class ControlLoop:
         send_statustext: Callable[[int, str], None],
         clock: Callable[[], float],
         period_s: float,
+        perf_clock: Callable[[], float] | None = None,
+        state_wall_rx_s: Callable[[], float] | None = None,
+        lockstep_ack: Callable[[int, float], None] | None = None,
     ) -> None:
         self.ticker = ticker
+        self.perf_clock = clock if perf_clock is None else perf_clock
+        self._state_wall_rx_s = state_wall_rx_s
+        self._lockstep_ack = lockstep_ack
+        self.last_reset: EstimatorReset | None = None
+        """The autopilot's last estimator reset seen (its ``t_rx_s`` on this clock)."""
         self.core = core
         self.supervisor = core.supervisor
         self.output = output
@@ -132,8 +158,12 @@ class ControlLoop:
 
     def _tick(self, timing: TickTiming) -> None:
         now = timing.start_s
+        wall0 = self.perf_clock()
         self.last_tick_s = now
-        state = self.estimator.latest
+        estimator = self.estimator
+        if estimator.pending_reset is not None:
+            self._on_reset(estimator.take_reset(), now)
+        state = estimator.latest
         age = None if state is None else now - state.t_rx_s
         if state is not None:
             state_vector(state, self._state_vec)
@@ -156,22 +186,29 @@ class ControlLoop:
             command, sent = self.output.failsafe(now)
             if command is not None:
                 row["actuators"] = self.actuators.controls(command)
-        t_done = self.clock()
+        t_done = self.perf_clock()
         if sent:
             self.setpoints_sent += 1
             if math.isnan(self.streaming_since_s):
                 self.streaming_since_s = now
         else:
             self.streaming_since_s = math.nan
-        compute = t_done - now
+        compute = t_done - wall0
         row["tick"] = timing.index
         row["sent"] = sent
         row["missed"] = min(timing.missed, 65535)
         row["lateness_s"] = timing.lateness_s
         row["compute_s"] = compute
-        row["latency_s"] = t_done - state.t_rx_s if (sent and state is not None) else math.nan
+        if not sent or state is None:
+            row["latency_s"] = math.nan
+        elif self._state_wall_rx_s is None:
+            row["latency_s"] = compute + (now - state.t_rx_s)
+        else:
+            row["latency_s"] = t_done - self._state_wall_rx_s()
         self.output.fill_status(row, now)
         self.recorder.commit()
+        if not sent and self._lockstep_ack is not None:
+            self._lockstep_ack(timing.index, now)
         self._account(timing, compute, sent, float(row["solve_time_s"]))
 
     def _account(self, timing: TickTiming, compute: float, sent: bool, solve_s: float) -> None:
@@ -209,8 +246,30 @@ class ControlLoop:
         text = f"ihmpcd {mode.name}: {reason}"
         self._statustext(_SEVERITY[mode], _with_suffix(text, extra))
 
+    def _on_reset(self, reset: EstimatorReset | None, now_s: float) -> None:
+        """An estimator reset of the autopilot: logged, announced, recorded."""
+        if reset is None:
+            return
+        self.last_reset = reset
+        text = reset.describe()
+        self.recorder.event(now_s, "estimator_reset", text=text)
+        if self._events.allow(now_s):
+            logger.warning("autopilot %s%s", text, self._events.suffix())
+            self._statustext(4, "ihmpcd: autopilot estimator reset")
+
+    def _cause(self, tr: Transition) -> str:
+        """The transition's reason, naming a recent estimator reset as its likely cause."""
+        reset = self.last_reset
+        if reset is None or not 0.0 <= tr.t_s - reset.t_rx_s <= RESET_CAUSE_S:
+            return tr.reason
+        return f"{tr.reason} ({tr.t_s - reset.t_rx_s:.2f} s after an {reset.describe()})"
+
     def _on_transition(self, tr: Transition) -> None:
+        reason = self._cause(tr)
+        if reason is not tr.reason:
+            tr = Transition(tr.t_s, tr.old, tr.new, reason)
         self.transitions.append(tr)
+        self.recorder.event(tr.t_s, "transition", old=tr.old.name, new=tr.new.name, reason=reason)
         self._announce(tr.new, tr.reason, tr.t_s, tr.old)
         if tr.new is Mode.ACTIVE and not self._ready_sent:
             self._ready_sent = True
@@ -236,11 +295,17 @@ class ControlLoop:
             return  # the same set-point again (a client streaming it): nothing to say
         if why is not None:
             self.setpoint_refusals += 1
+        else:
+            pos = core.setpoint.position_ned_m
+            self.recorder.event(
+                self.clock(), "setpoint", text=f"{pos} yaw {core.setpoint.yaw_rad:.4f} rad"
+            )
         limiter = self._setpoint_events
         if not limiter.allow(self.clock()):
             return
         extra = limiter.suffix()
         if why is not None:
+            self.recorder.event(self.clock(), "setpoint_refused", text=why)
             logger.warning("set-point refused: %s%s", why, extra)
             text = f"ihmpcd: setpoint refused: {why}"
             self._statustext(4, _with_suffix(text, extra))

@@ -60,6 +60,7 @@ from daemon.codec import CodecCounters, MavlinkCodec
 from daemon.config import MavlinkConfig, OffboardConfig
 from daemon.core import POSITION_TARGET_YAW_IGNORE
 from daemon.px4_params import ParamReader
+from daemon.scheduler import SimClock
 from daemon.signing import Signing
 from daemon.state import (
     MSG_ATTITUDE_QUATERNION,
@@ -95,6 +96,19 @@ _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 _TIMESYNC = mavlink.MAVLINK_MSG_ID_TIMESYNC
 _POSITION_TARGET = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
+_SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
+LOCKSTEP_ACK_NAME = b"lockstep"
+"""NAMED_VALUE_INT name of the lockstep acknowledgement (docs/sitl.md, "Lockstep")."""
+
+
+def _autopilot_time_s(m: Any, mid: int) -> float | None:
+    """The autopilot time a message carries, s (None: it carries none we use)."""
+    if mid in (MSG_ODOMETRY, MSG_HIGHRES_IMU):
+        return int(m.time_usec) * 1e-6
+    if mid in (MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED, _SYSTEM_TIME):
+        return int(m.time_boot_ms) * 1e-3
+    return None
+
 
 #: ``on_params(values, missing)``: the parameters read (decoded) and those that never answered.
 ParamsCallback = Callable[[dict[str, float | int], list[str]], None]
@@ -182,6 +196,16 @@ class MavlinkRole:
         MAVLink 2 signing (sign all we send, accept what its policy accepts); default: off.
     on_params : callable, optional
         See :data:`ParamsCallback`; called by :meth:`params_loop` after each read.
+    sim_clock : SimClock, optional
+        Lockstep: the simulator's clock, advanced by the autopilot time of each timed message
+        (states, SYSTEM_TIME) before it is handled, and the receive time of every message
+        (the transport's wall-clock read time is not used). ``clock`` should be the same.
+    on_beacon : callable, optional
+        Lockstep: ``on_beacon(t_s)`` on each autopilot SYSTEM_TIME (the simulator's clock
+        beacon in a period without a state, :class:`daemon.scheduler.LockstepTicker`).
+    on_state_wall : callable, optional
+        ``on_state_wall(t_read_s)`` before ``on_state``: the transport's read time of the new
+        state (with ``sim_clock``, the wall time the latency is measured from).
     """
 
     def __init__(
@@ -204,6 +228,9 @@ class MavlinkRole:
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
         signing: Signing | None = None,
         on_params: ParamsCallback | None = None,
+        sim_clock: SimClock | None = None,
+        on_beacon: Callable[[float], None] | None = None,
+        on_state_wall: Callable[[float], None] | None = None,
     ) -> None:
         if not link_timeout_s > 0.0:
             raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
@@ -243,6 +270,11 @@ class MavlinkRole:
         self._clock_ns = clock_ns
         self._unix_clock = unix_clock
         self._sleep = sleep
+        self._sim_clock = sim_clock
+        self._on_beacon = on_beacon
+        self._on_state_wall = on_state_wall
+        self.lockstep_acks = 0
+        """Lockstep: ticks answered with an acknowledgement instead of a setpoint."""
         # Link and autopilot status.
         self._hb_rx_s = -math.inf
         self._hb_lost = False
@@ -311,14 +343,25 @@ class MavlinkRole:
         msgs = self.codec.feed(data)
         if not msgs:
             return
+        sim = self._sim_clock
+        t_read_s = t_rx_s
         wall = self._unix_clock()
         record = self._record
         ap_sys, ap_comp = self.autopilot
         new_state = False
         for m in msgs:
-            record(m.get_msgbuf(), wall)
             mid = m.get_msgId()
-            if m.get_srcSystem() == ap_sys and m.get_srcComponent() == ap_comp:
+            from_autopilot = m.get_srcSystem() == ap_sys and m.get_srcComponent() == ap_comp
+            if sim is not None:
+                # Lockstep: the message's own time is the clock (SimClock); stamps follow it.
+                if from_autopilot:
+                    ap_s = _autopilot_time_s(m, mid)
+                    if ap_s is not None:
+                        sim.advance(ap_s)
+                t_rx_s = sim()
+                wall = self._unix_clock()
+            record(m.get_msgbuf(), wall)
+            if from_autopilot:
                 if mid in _STATE_IDS:
                     est = self.estimator
                     if est.update(m, t_rx_s) is not None:
@@ -336,10 +379,14 @@ class MavlinkRole:
                     self._on_timesync(m)
                 elif mid == _PARAM_VALUE:
                     self._on_param_value(m)
+                elif mid == _SYSTEM_TIME and self._on_beacon is not None:
+                    self._on_beacon(t_rx_s)
             if mid == _POSITION_TARGET:
                 self._on_position_target_msg(m)
         if new_state:
             # States that came in one read are coalesced: the ticker hears of the newest only.
+            if self._on_state_wall is not None:
+                self._on_state_wall(t_read_s)
             self._on_state(t_rx_s)
 
     def _on_heartbeat(self, m: Any, t_rx_s: float) -> None:
@@ -434,6 +481,17 @@ class MavlinkRole:
             msg.controls = controls[8 * g : 8 * g + 8].tolist()
             ok = self.send(msg) and ok
         return ok
+
+    def send_lockstep_ack(self, tick: int, now_s: float) -> None:
+        """Lockstep: tell the simulator a tick is done that sent no setpoint (WAIT_*, FAILSAFE,
+        a refused command), so that it steps on without the autopilot seeing a setpoint: one
+        NAMED_VALUE_INT ``lockstep`` = tick index (docs/sitl.md, "Lockstep")."""
+        self.lockstep_acks += 1
+        self.send(
+            self.codec.mav.named_value_int_encode(
+                int(now_s * 1e3) & 0xFFFFFFFF, LOCKSTEP_ACK_NAME, tick & 0x7FFFFFFF
+            )
+        )
 
     async def command(self, command: int, *params: float) -> CommandResult:
         """Send a COMMAND_LONG to the autopilot and wait for its COMMAND_ACK, with retries.

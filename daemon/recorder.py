@@ -71,7 +71,7 @@ import numpy as np
 import numpy.typing as npt
 
 from daemon.errors import DaemonError
-from daemon.ticklog import FORMAT_VERSION, MAGIC, RECORD_SIZE, TICK_DTYPE
+from daemon.ticklog import EVENTS_SUFFIX, FORMAT_VERSION, MAGIC, RECORD_SIZE, TICK_DTYPE
 
 logger = logging.getLogger(__name__)
 
@@ -468,6 +468,10 @@ class Recorder:
         self._raw_frames = 0
         self._tick: _Stream | None = None
         self._tlog: _Stream | None = None
+        self._events: _Stream | None = None
+        self._event_lines = bytearray()
+        self._event_count = 0
+        self.events_path: Path | None = None
         self._writer: _Writer | None = None
         self._health = _Health()
         self.overruns = 0
@@ -499,6 +503,10 @@ class Recorder:
                 start = MAGIC + struct.pack("<I", len(blob)) + blob
                 self._tick = _open(opener, self.tick_path, RECORD_SIZE, start)
                 streams.append(self._tick)
+                # The events beside it: what the fixed-size records cannot hold (reasons).
+                self.events_path = self.tick_path.with_suffix(EVENTS_SUFFIX)
+                self._events = _open(opener, self.events_path, None, b"")
+                streams.append(self._events)
             if tlog:
                 self.tlog_path = self.directory / f"ihmpcd-{stamp}.tlog"
                 self._tlog = _open(opener, self.tlog_path, None, b"")
@@ -541,6 +549,18 @@ class Recorder:
             self.overruns += 1
             self.flush()
 
+    def event(self, t_s: float, kind: str, **fields: Any) -> None:
+        """Append one event to the events file (a JSON line ``{"t_s", "kind", ...}``).
+
+        ``t_s`` is on the tick log's clock. Kinds: ``transition`` (``old``, ``new``,
+        ``reason``: every supervisor transition), ``estimator_reset``, ``setpoint``,
+        ``setpoint_refused`` (``text``). Not for the hot path: a few a second at most.
+        """
+        if self._events is not None:
+            line = json.dumps({"t_s": t_s, "kind": kind, **fields}, allow_nan=True)
+            self._event_lines += line.encode("utf-8", "replace") + b"\n"
+            self._event_count += 1
+
     def raw(self, frame: bytes | bytearray, t_unix_s: float) -> None:
         """Append one MAVLink frame to the .tlog buffer (``t_unix_s``: wall time, s)."""
         if self._tlog is not None:
@@ -567,6 +587,10 @@ class Recorder:
             w.offer(self._tlog, bytes(self._raw), self._raw_frames)
             self._raw.clear()
             self._raw_frames = 0
+        if self._events is not None and self._event_lines:
+            w.offer(self._events, bytes(self._event_lines), self._event_count)
+            self._event_lines.clear()
+            self._event_count = 0
 
     def wait_written(self, timeout_s: float = 5.0) -> bool:
         """Hand everything off and block until the writer has processed it (written or

@@ -6,8 +6,9 @@ a tick comes later than a whole period, the deadlines it overran are counted as 
 and skipped — the loop does one tick now and then returns to the grid; it never runs a
 burst of catch-up ticks (bunched setpoints would arrive at the autopilot together).
 
-:class:`LockstepTicker` ticks on each new state instead (the SITL's deterministic mode),
-with a timeout so that a silent link still drives the supervisor to HOLD and FAILSAFE.
+:class:`LockstepTicker` ticks on each new state instead (the SITL's deterministic mode), or
+on the simulator's clock beacon in a period without one; in lockstep the daemon's clock is the
+simulator's (:class:`SimClock`), so a state dropout ages the state as it would on a real link.
 
 Phase lock: the state stream (the autopilot's clock) and the companion's monotonic grid are not
 synchronised, so with a free-running grid a state waits anywhere between 0 and a whole period
@@ -42,6 +43,8 @@ from dataclasses import dataclass
 logger = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
+LOCKSTEP_TIMEOUT_S = 1.0
+"""Lockstep: wall time without a message from the simulator counted as a timeout, s."""
 SleepUntil = Callable[[float], Awaitable[None]]
 
 
@@ -240,27 +243,82 @@ class DeadlineScheduler:
                     await self._release.wait()
 
 
+class SimClock:
+    """The daemon's clock in lockstep: the simulator's time, on the monotonic axis.
+
+    In lockstep the simulator's time runs as fast as the daemon answers and stands still while
+    it waits, so the receive clock says nothing about a state's age. The clock advances instead
+    with the autopilot times the messages carry (a state's ``time_usec``, a clock beacon's
+    ``time_boot_ms``, :meth:`advance`): by as much as the newest of them moved, so a message
+    older than the newest seen (a state sampled before the last beacon) does not move it back,
+    and a clock that restarts (a simulator restarted, a log replayed from its start) is
+    followed from where it stands. It starts at the monotonic time of its creation, so time
+    before the first message is wall time.
+
+    Parameters
+    ----------
+    start_s : float
+        The clock's value before the first message, s (the monotonic time now).
+    """
+
+    __slots__ = ("_last_ap_s", "_now_s")
+
+    RESTART_S = 1.0
+    """An autopilot time this far behind the newest one is a restarted clock, s."""
+
+    def __init__(self, start_s: float) -> None:
+        self._now_s = start_s
+        self._last_ap_s = math.nan
+
+    def __call__(self) -> float:
+        """The simulator's time now, s."""
+        return self._now_s
+
+    def advance(self, autopilot_s: float) -> float:
+        """A message stamped ``autopilot_s`` (the autopilot's clock, s) arrived; the time now."""
+        last = self._last_ap_s
+        if autopilot_s > last:
+            self._now_s += autopilot_s - last
+            self._last_ap_s = autopilot_s
+        elif autopilot_s < last - self.RESTART_S or last != last:
+            self._last_ap_s = autopilot_s  # first message, or a restarted clock: from here on
+        return self._now_s
+
+
 class LockstepTicker:
-    """Ticks on each new state (``notify()``), or after ``timeout_s`` without one.
+    """Ticks on each new state (:meth:`notify`) or on a clock beacon (:meth:`beacon`).
+
+    With a :class:`SimClock`, time stands still between the simulator's messages, so a tick
+    without one would see nothing new; the ticker only waits, counting each ``timeout_s`` of
+    wall time without a message in ``timeouts`` (a stalled or vanished simulator).
 
     Parameters
     ----------
     timeout_s : float
-        Longest wait for a state, s; a tick then happens anyway (the supervisor sees
-        the stale state).
+        Wall time after which a wait without a message is counted as a timeout, s.
+    period_s : float
+        The control period, s: a beacon less than half a period after the last tick makes no
+        tick (it shares its period with a state).
     clock : callable
-        Monotonic clock, s.
+        The daemon's clock (a :class:`SimClock` in the daemon), s.
     """
 
-    def __init__(self, timeout_s: float, *, clock: Clock = time.monotonic) -> None:
+    def __init__(
+        self, timeout_s: float, *, period_s: float = 0.01, clock: Clock = time.monotonic
+    ) -> None:
         self.timeout_s = timeout_s
+        self.period_s = period_s
         self._clock = clock
         self._event = asyncio.Event()
         self._index = 0
         self._stamp_s = math.nan
+        self._last_tick_s = -math.inf
         self.timeouts = 0
         self.missed_total = 0
         self.ticks = 0
+        self.beacon_ticks = 0
+        """Ticks made by a clock beacon (a period without a state: a dropout or a gap)."""
+        self._beacon_pending = False
 
     @property
     def measured_period(self) -> float:
@@ -268,23 +326,35 @@ class LockstepTicker:
         return math.nan
 
     def notify(self, t_rx_s: float) -> None:
-        """A new state was received at ``t_rx_s`` (monotonic, s)."""
+        """A new state was received at ``t_rx_s`` (the daemon's clock, s)."""
         self._stamp_s = t_rx_s
+        self._beacon_pending = False
         self._event.set()
 
+    def beacon(self, t_s: float) -> None:
+        """The simulator's clock beacon at ``t_s``: a tick, unless this period had one."""
+        if t_s - self._last_tick_s >= 0.5 * self.period_s and not self._event.is_set():
+            self._stamp_s = t_s
+            self._beacon_pending = True
+            self._event.set()
+
     async def wait(self) -> TickTiming:
-        """Wait for the next state (or the timeout) and return the tick's timing."""
+        """Wait for the next state or beacon and return the tick's timing."""
         # asyncio.timeout, not wait_for: on Python 3.11 wait_for swallows a cancellation that
         # arrives in the loop turn the state does, and the daemon would never stop.
-        try:
-            async with asyncio.timeout(self.timeout_s):
-                await self._event.wait()
-        except TimeoutError:
-            self.timeouts += 1
+        while not self._event.is_set():
+            try:
+                async with asyncio.timeout(self.timeout_s):
+                    await self._event.wait()
+            except TimeoutError:
+                self.timeouts += 1
         self._event.clear()
         now = self._clock()
-        stamp = now if math.isnan(self._stamp_s) else self._stamp_s
+        stamp = self._stamp_s
         self._stamp_s = math.nan
+        self.beacon_ticks += self._beacon_pending
+        self._beacon_pending = False
+        self._last_tick_s = now
         timing = TickTiming(self._index, stamp, now, now - stamp, 0)
         self._index += 1
         self.ticks += 1
@@ -292,13 +362,14 @@ class LockstepTicker:
 
 
 def make_ticker(
-    *, lockstep: bool, period_s: float, state_stale_s: float
+    *, lockstep: bool, period_s: float, clock: Clock = time.monotonic
 ) -> DeadlineScheduler | LockstepTicker:
-    """The daemon's tick source: on each new state (lockstep), or the phase-locked clock grid
-    with deadlines 2.5 ms behind the states (a margin for their jitter) and a state up to half
-    a period before a deadline starting its tick at once."""
+    """The daemon's tick source: on each new state or beacon (lockstep; ``clock`` is then the
+    :class:`SimClock`), or the phase-locked clock grid with deadlines 2.5 ms behind the states
+    (a margin for their jitter) and a state up to half a period before a deadline starting its
+    tick at once."""
     if lockstep:
-        return LockstepTicker(state_stale_s)
+        return LockstepTicker(LOCKSTEP_TIMEOUT_S, period_s=period_s, clock=clock)
     return DeadlineScheduler(
         period_s, phase_offset_s=0.25 * period_s, release_window_s=0.5 * period_s
     )

@@ -143,6 +143,9 @@ class VehicleState:
         Roll, pitch, yaw (ZYX), rad.
     rates_frd_rad_s : tuple of 3 floats
         Body rates p, q, r, rad/s.
+    reset_counter : int
+        ODOMETRY's ``reset_counter`` (the autopilot's estimator changes it on every reset, a
+        step in the estimate); −1 where the source has none (composite).
     """
 
     t_rx_s: float
@@ -152,11 +155,43 @@ class VehicleState:
     quaternion_wxyz: tuple[float, float, float, float]
     euler_rad: tuple[float, float, float]
     rates_frd_rad_s: tuple[float, float, float]
+    reset_counter: int = -1
 
     def as_vector(self) -> npt.NDArray[np.float64]:
         """The absolute 12-state vector (NED position and velocity, Euler, FRD rates)."""
         return np.array(
             (*self.position_ned_m, *self.velocity_ned_m_s, *self.euler_rad, *self.rates_frd_rad_s)
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorReset:
+    """The autopilot's estimator reset between two accepted states.
+
+    Attributes
+    ----------
+    t_rx_s : float
+        Receive time of the first state after it, s.
+    old_counter, new_counter : int
+        ODOMETRY ``reset_counter`` before and after.
+    position_step_m : float
+        Distance between the two states' positions, m (the reset's step plus the motion
+        between the two states).
+    yaw_step_rad : float
+        Their yaw difference, rad.
+    """
+
+    t_rx_s: float
+    old_counter: int
+    new_counter: int
+    position_step_m: float
+    yaw_step_rad: float
+
+    def describe(self) -> str:
+        """``estimator reset (counter 3 -> 4): position step 2.31 m, yaw step 0.0 deg``."""
+        return (
+            f"estimator reset (counter {self.old_counter} -> {self.new_counter}): position step"
+            f" {self.position_step_m:.2f} m, yaw step {math.degrees(self.yaw_step_rad):.1f} deg"
         )
 
 
@@ -354,6 +389,10 @@ class StateEstimator:
         self._gyro: tuple[float, int, tuple[float, float, float]] | None = None
         self.clock_jumps = 0
         self.reboots = 0
+        self.resets = 0
+        """Estimator resets: accepted states whose ``reset_counter`` changed."""
+        self.pending_reset: EstimatorReset | None = None
+        """The last reset not yet taken by the control loop (:meth:`take_reset`)."""
         # Time base: the last accepted state's autopilot time (µs, −1: none) and receive time.
         self._base_us = -1
         self._base_rx_s = 0.0
@@ -390,6 +429,11 @@ class StateEstimator:
         no more than the time since the last accepted state) is taken as a reboot, at once.
         """
         self._heartbeat_gap = True
+
+    def take_reset(self) -> EstimatorReset | None:
+        """The last estimator reset since the previous call (None: none)."""
+        reset, self.pending_reset = self.pending_reset, None
+        return reset
 
     def take_rejections(self) -> dict[str, int]:
         """Rejections since the last call, by reason (only the reasons that occurred)."""
@@ -463,6 +507,16 @@ class StateEstimator:
         self._base_rx_s = t_rx_s
         self._heartbeat_gap = False
         self._chain_len = 0
+        last = self.latest
+        if last is not None and state.reset_counter != last.reset_counter >= 0:
+            self.resets += 1
+            self.pending_reset = EstimatorReset(
+                t_rx_s,
+                last.reset_counter,
+                state.reset_counter,
+                math.dist(last.position_ned_m, state.position_ned_m),
+                abs(wrap_pi(state.euler_rad[2] - last.euler_rad[2])),
+            )
         self.latest = state
         return state
 
@@ -524,7 +578,10 @@ class StateEstimator:
             return None
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:
             v = rotate_body_to_ned(q, v)
-        return VehicleState(t_rx_s, int(msg.time_usec), p, v, q, euler_from_quaternion(*q), w)
+        return VehicleState(
+            t_rx_s, int(msg.time_usec), p, v, q, euler_from_quaternion(*q), w,
+            int(msg.reset_counter),
+        )  # fmt: skip
 
     def _composite(self, msg: Any, t_rx_s: float) -> VehicleState | None:
         p = (float(msg.x), float(msg.y), float(msg.z))

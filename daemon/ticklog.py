@@ -11,6 +11,9 @@ A streaming, crash-safe binary format::
     records   N × record_size bytes, each a little-endian packed row of :data:`TICK_DTYPE`
                         whose last field ``crc`` is the CRC-32 (zlib) of the row's other bytes
 
+Beside it, ``*.events`` (:data:`EVENTS_SUFFIX`) holds what a fixed-size record cannot: each
+supervisor transition with its reason, estimator resets, set-point changes (JSON lines).
+
 Records are fixed-size and self-checking. :func:`read_tick_log` reads every record whose CRC
 holds: a file cut short (power loss, SIGKILL) reads up to its last complete record, and a
 damaged region (a flipped bit, a partial write that left the rest of the file out of step) is
@@ -34,6 +37,10 @@ import numpy.typing as npt
 
 MAGIC = b"IHMPCTL1"
 FORMAT_VERSION = 1
+EVENTS_SUFFIX = ".events"
+"""The events file beside a tick log (same stem): one JSON object a line, ``{"t_s": s on the
+tick log's clock, "kind": "transition" | "estimator_reset" | "setpoint" | "setpoint_refused",
+...}``; a transition has ``old``, ``new`` and ``reason``, the others ``text``."""
 
 
 #: One tick. Times are monotonic seconds; NaN where a value does not exist that tick.

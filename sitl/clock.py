@@ -8,10 +8,13 @@ the baud.
 Lockstep (:class:`LockstepRunner`), per control period ``T`` (10 ms):
 
 1. write every frame due by the period's start ``t_k`` (stamped with sim time);
-2. if those frames held the trigger message (ODOMETRY by default), wait until a complete
-   setpoint — SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, both received since the last period —
-   has arrived; messages after the completing one wait for the next period; replies (ACKs,
-   TIMESYNC) are sent while waiting;
+2. if those frames held no trigger message (ODOMETRY by default: a link dropout, or a gap in a
+   replayed log), add the clock beacon, a SYSTEM_TIME at ``t_k`` that no dropout drops (the
+   companion's lockstep clock is made of the messages' times, so a dropout takes its time);
+   then wait until a complete setpoint — SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, both
+   received since the last period, or the companion's acknowledgement of a period it sent no
+   setpoint for (NAMED_VALUE_INT ``lockstep``: in FAILSAFE) — has arrived; messages after the
+   completing one wait for the next period; replies (ACKs, TIMESYNC) are sent while waiting;
 3. if none arrives within ``[lockstep] timeout_s`` of wall time, advance anyway and from then
    on run at real-time pace, not waiting, until a complete setpoint arrives again (so PX4's
    failsafes work and a silent companion does not stall the run);
@@ -30,11 +33,15 @@ import logging
 import select
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.link import PtyLink
 from sitl.sim import Simulation
+
+if TYPE_CHECKING:
+    from sitl.ulog_player import LogPlayer
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +60,7 @@ class _Runner:
 
     def __init__(
         self,
-        sim: Simulation,
+        sim: Simulation | LogPlayer,
         link: PtyLink,
         should_stop: Callable[[], bool],
         can_link: PtyLink | None = None,
@@ -89,7 +96,7 @@ class RealTimeRunner(_Runner):
 
     def __init__(
         self,
-        sim: Simulation,
+        sim: Simulation | LogPlayer,
         link: PtyLink,
         should_stop: Callable[[], bool],
         can_link: PtyLink | None = None,
@@ -175,7 +182,7 @@ class LockstepRunner(_Runner):
 
     def __init__(
         self,
-        sim: Simulation,
+        sim: Simulation | LogPlayer,
         link: PtyLink,
         should_stop: Callable[[], bool],
         can_link: PtyLink | None = None,
@@ -264,11 +271,13 @@ class LockstepRunner(_Runner):
         free_run_origin: tuple[float, float] | None = None  # (wall, sim) when free run began
         while not self.should_stop():
             out, n_trigger = sim.pop_tx(sim.time_s)
+            if not n_trigger and not first:
+                out += sim.beacon(sim.time_s)  # a period without a state still takes its time
+                n_trigger = 1
             if out:
                 link.write(out)
             self._write_can()
-            if sim.finished or (max_time_s is not None and sim.time_s >= max_time_s):
-                return
+            done = sim.finished or (max_time_s is not None and sim.time_s >= max_time_s)
             if n_trigger and (synced or first):
                 timeout = lockstep.start_timeout_s if first else lockstep.timeout_s
                 complete = self._wait_for_setpoint(timeout, out if first else None)
@@ -285,6 +294,8 @@ class LockstepRunner(_Runner):
                 if not synced:
                     logger.info("t=%.3f lockstep: back in step", sim.time_s)
                 synced, free_run_origin = True, None
+            if done:  # the last period's state answered too: every state has its tick
+                return
             sim.clear_step()
             for _ in range(substeps):
                 sim.step_physics()

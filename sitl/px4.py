@@ -59,6 +59,7 @@ FloatArray = NDArray[np.float64]
 
 FORCE_DISARM_MAGIC = 21196
 ERROR_LOG_INTERVAL_S = 1.0
+LOCKSTEP_ACK_NAME = "lockstep"  # NAMED_VALUE_INT: a lockstep period answered without setpoint
 """A failing handler is logged at most once per this much sim time (the rest are counted)."""
 NAV_MC_ALT_RAD_M = 0.8
 """PX4's NAV_MC_ALT_RAD: the takeoff is done when the altitude is this close to the target."""
@@ -262,6 +263,9 @@ class Px4Emulator:
         self.stats = Px4Stats()
         self.controls: dict[int, NDArray[np.float64]] = {}
         self.groups_since_step: set[int] = set()
+        self.lockstep_acked = False
+        """Lockstep: the companion acknowledged this period without a setpoint."""
+        self.lockstep_acks = 0
         self.offboard_engaged_s: float | None = None  # first time OFFBOARD was entered
         self._estimate_position_ned_m = self.hold.position_ned_m.copy()
         self._estimate_yaw_rad = 0.0
@@ -281,6 +285,7 @@ class Px4Emulator:
             "TIMESYNC": self._on_timesync,
             "HEARTBEAT": self._on_heartbeat,
             "PING": self._on_ping,
+            "NAMED_VALUE_INT": self._on_named_value_int,
             "MISSION_REQUEST_LIST": self._on_mission_request_list,
             "MISSION_COUNT": self._on_mission_count,
             "MISSION_CLEAR_ALL": self._on_mission_clear_all,
@@ -380,12 +385,21 @@ class Px4Emulator:
         return position, velocity, acceleration, hold.yaw_rad
 
     def complete_setpoint(self) -> bool:
-        """True if both groups arrived since the last :meth:`clear_step` (lockstep)."""
-        return {0, 1} <= self.groups_since_step
+        """True if both groups arrived since the last :meth:`clear_step`, or the companion
+        acknowledged the period without a setpoint (lockstep)."""
+        return self.lockstep_acked or {0, 1} <= self.groups_since_step
 
     def clear_step(self) -> None:
         """Start collecting the groups for the next lockstep period."""
         self.groups_since_step.clear()
+        self.lockstep_acked = False
+
+    def _on_named_value_int(self, msg: mavlink2.MAVLink_message, now_s: float) -> None:
+        # The companion's lockstep acknowledgement (docs/sitl.md, "Lockstep"); a real PX4
+        # forwards NAMED_VALUE_INT and otherwise ignores it, as do we for any other name.
+        if str(msg.name).rstrip("\0") == LOCKSTEP_ACK_NAME:
+            self.lockstep_acked = True
+            self.lockstep_acks += 1
 
     @property
     def system_status(self) -> int:

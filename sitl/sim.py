@@ -30,7 +30,7 @@ from sitl.plant import NO_DISTURBANCE, Disturbance, Plant
 from sitl.px4 import Px4Emulator
 from sitl.scenarios import Scenario, SetpointEvent
 from sitl.sensors import SensorModel, StateEstimate
-from sitl.telemetry import BatteryModel, TelemetryContext, build_message
+from sitl.telemetry import SITL_EPOCH_UNIX_US, BatteryModel, TelemetryContext, build_message
 from sitl.truthlog import TruthLog
 
 if TYPE_CHECKING:
@@ -164,6 +164,7 @@ class Simulation:
             stats=self.link_stats,
         )
         self._pending: collections.deque[mavlink2.MAVLink_message] = collections.deque()
+        self.beacons = 0
         self._setpoint_sent: SetpointEvent | None = None
         self._setpoint_sent_s = -math.inf
         self._was_dropout = False
@@ -234,7 +235,9 @@ class Simulation:
             )
         self._submit_replies(now)
         if stop_at_complete_setpoint:
-            return handled if can is not None else self.px4.complete_setpoint()
+            if can is not None:  # CAN commands, or the lockstep acknowledgement on MAVLink
+                return handled or self.px4.lockstep_acked
+            return self.px4.complete_setpoint()
         return handled
 
     def receive_can(self, data: bytes) -> None:
@@ -386,6 +389,20 @@ class Simulation:
         frames = self.uart_tx.pop_due(now_s)
         trigger = self.config.lockstep.trigger_message
         return b"".join(f for _, f in frames), sum(1 for tag, _ in frames if tag == trigger)
+
+    def beacon(self, now_s: float) -> bytes:
+        """The lockstep clock beacon of a period without a trigger (a dropout): a SYSTEM_TIME
+        at ``now_s`` from the PX4 (docs/sitl.md, "Lockstep").
+
+        It is the simulation's clock, not the PX4's telemetry, so a link dropout does not drop
+        it: in lockstep the companion's clock is made of the messages' times, and without it a
+        dropout would take no time at all for the companion.
+        """
+        self.beacons += 1
+        msg = mavlink2.MAVLink_system_time_message(
+            SITL_EPOCH_UNIX_US + round(now_s * 1e6), round(now_s * 1e3)
+        )
+        return self.codec.pack(msg)
 
     # ------------------------------------------------------------------ logging
     def _event(self, time_s: float, name: str, detail: str) -> None:

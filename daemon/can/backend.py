@@ -79,8 +79,12 @@ class CanBackend:
         max_flap_rad: float,
         failsafe_command: ActuatorCommand,
         start_s: float,
+        clock: Callable[[], float] | None = None,
     ) -> None:
         self.cfg = cfg
+        # The daemon's clock stamps what is received (lockstep: the simulator's, so that status
+        # ages count in the same time as the ticks); None: the transport's monotonic stamp.
+        self._clock = clock
         self.name = "can"
         self.max_thrust_n = float(max_thrust_n)
         self.node = CanNode(
@@ -125,7 +129,14 @@ class CanBackend:
         self.transfers_rx = 0
 
     @classmethod
-    def for_actuators(cls, cfg: CanConfig, actuators: ActuatorMap, *, start_s: float) -> CanBackend:
+    def for_actuators(
+        cls,
+        cfg: CanConfig,
+        actuators: ActuatorMap,
+        *,
+        start_s: float,
+        clock: Callable[[], float] | None = None,
+    ) -> CanBackend:
         """The backend of a vehicle's actuator map: its limits, and the FAILSAFE descent
         command — the trim scaled by ``failsafe_thrust_fraction``, through the final clamp."""
         _, failsafe = actuators.command(actuators.trim_u * cfg.failsafe_thrust_fraction)
@@ -135,6 +146,7 @@ class CanBackend:
             max_flap_rad=actuators.max_flap_rad,
             failsafe_command=failsafe,
             start_s=start_s,
+            clock=clock,
         )
 
     # ------------------------------------------------------------------ lifecycle
@@ -185,6 +197,8 @@ class CanBackend:
 
     # ------------------------------------------------------------------ traffic
     def _on_message(self, msg: can.Message, t_rx_s: float) -> None:
+        if self._clock is not None:
+            t_rx_s = self._clock()
         if self.log is not None:
             self.log(msg)
         tr = self.node.on_frame(

@@ -7,7 +7,7 @@ import itertools
 
 import pytest
 
-from daemon.scheduler import DeadlineScheduler, LockstepTicker
+from daemon.scheduler import DeadlineScheduler, LockstepTicker, SimClock
 
 
 class FakeClock:
@@ -95,17 +95,53 @@ def test_real_clock_rate() -> None:
     assert 0.19 < elapsed < 0.26
 
 
-def test_lockstep_ticks_on_state_and_times_out() -> None:
+def test_lockstep_ticks_on_state_and_counts_a_silence_without_ticking() -> None:
     async def go() -> None:
-        ticker = LockstepTicker(0.05)
+        ticker = LockstepTicker(0.02)
         loop = asyncio.get_running_loop()
         loop.call_later(0.01, ticker.notify, loop.time())
         tick = await ticker.wait()
-        assert tick.missed == 0 and ticker.timeouts == 0 and tick.lateness_s >= 0
+        assert tick.missed == 0 and ticker.timeouts == 0 and ticker.ticks == 1
+        # A silent simulator: time stands still, so no tick, only timeouts counted ...
+        loop.call_later(0.07, ticker.notify, loop.time())
         await ticker.wait()
-        assert ticker.timeouts == 1 and ticker.ticks == 2
+        # ... until the next state, which ticks.
+        assert ticker.timeouts >= 2 and ticker.ticks == 2
 
     _run(go())
+
+
+def test_a_lockstep_beacon_ticks_only_in_a_period_without_a_state() -> None:
+    clock = SimClock(100.0)
+
+    async def go() -> list[float]:
+        ticker = LockstepTicker(1.0, period_s=0.01, clock=clock)
+        starts = []
+        clock.advance(5.0)  # the first message sets the origin: the clock stays at 100
+        ticker.notify(clock())
+        starts.append((await ticker.wait()).start_s)
+        # The 1 Hz SYSTEM_TIME stream stamped with the same period's state: no second tick.
+        ticker.beacon(clock())
+        assert not ticker._event.is_set()
+        for _ in range(3):  # a dropout: beacons only, one a period
+            ticker.beacon(clock.advance(clock() - 100.0 + 5.0 + 0.01))
+            starts.append((await ticker.wait()).start_s)
+        assert ticker.beacon_ticks == 3
+        return starts
+
+    starts = _run(go())
+    assert starts == pytest.approx([100.0, 100.01, 100.02, 100.03])
+
+
+def test_sim_clock_follows_the_newest_autopilot_time_and_a_restart() -> None:
+    clock = SimClock(50.0)
+    assert clock() == 50.0
+    assert clock.advance(20.0) == 50.0  # the origin
+    assert clock.advance(20.5) == pytest.approx(50.5)
+    assert clock.advance(20.4) == pytest.approx(50.5)  # an older sample: no step back
+    assert clock.advance(20.6) == pytest.approx(50.6)  # and no double count after it
+    assert clock.advance(3.0) == pytest.approx(50.6)  # restarted clock: followed from here
+    assert clock.advance(3.25) == pytest.approx(50.85)
 
 
 def test_phase_lock_moves_deadlines_just_after_the_state() -> None:
