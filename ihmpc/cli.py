@@ -230,7 +230,7 @@ def _fly_paths(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path
             raise _UsageError(f"--log-dir {exc}") from None
     if args.json not in (None, "-"):
         summary_json = _output_path(args.json, "--json")
-    if args.plot is not None:
+    if getattr(args, "plot", None) is not None:
         plot = _output_path(args.plot, "--plot")
         try:
             from . import plot as _  # noqa: F401 (matplotlib is an extra: say so before flying)
@@ -240,6 +240,56 @@ def _fly_paths(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path
     return log_dir, summary_json, plot
 
 
+def _fly_ulog(args: argparse.Namespace, ulog: Path, *, lockstep: bool) -> int:
+    """A PX4 flight log replayed through the real daemon, and its report (ihmpc.ulog_report)."""
+    import tempfile
+
+    from configs.files import vehicle_config_path
+
+    from .fly import FlightError, FlightSpec, check_spec, fly
+    from .ulog_report import format_report, report
+
+    if getattr(args, "plot", None) is not None:
+        raise _UsageError("--plot: not for a replayed log (plot the exported ULog instead)")
+    spec = FlightSpec(
+        scenario="hover",
+        lockstep=lockstep,
+        duration_s=args.duration,
+        config=Path(args.config) if args.config else vehicle_config_path(),
+        signing=getattr(args, "signing", False),
+        ulog=ulog,
+        ulog_origin=args.ulog_origin,
+    )
+    try:  # the log and the config before anything starts: a bad one is one line
+        duration = check_spec(spec)
+    except FlightError as exc:
+        raise _UsageError(str(exc)) from None
+    kept_log_dir, report_json, _ = _fly_paths(args)
+    spec = dataclasses.replace(spec, config=spec.config.resolve())
+    command = f"ihmpc {args.command}"
+    with contextlib.ExitStack() as stack:
+        if kept_log_dir is None:
+            log_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ihmpc-")))
+        else:
+            log_dir = kept_log_dir
+        clock = "lockstep" if lockstep else "real time"
+        print(
+            f"{command}: {ulog} ({duration:.1f} s of states, {clock}), logs in {log_dir}",
+            file=sys.stderr,
+        )
+        try:
+            fly(spec, log_dir)
+        except FlightError as exc:
+            print(f"{command}: {exc}", file=sys.stderr)
+            return 1
+        r = report(log_dir)
+        out = sys.stderr if args.json == "-" else sys.stdout
+        print(format_report(r), file=out)
+        if args.json is not None:
+            _write_json(report_json, r.to_json())
+    return 0
+
+
 def _fly(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -247,6 +297,8 @@ def _fly(args: argparse.Namespace) -> int:
     from .fly import FlightError, FlightSpec, check_spec, fly
     from .metrics import format_summary, summarize
 
+    if args.ulog is not None:
+        return _fly_ulog(args, Path(args.ulog), lockstep=args.lockstep)
     spec = FlightSpec(
         scenario=args.scenario,
         lockstep=args.lockstep,
@@ -306,6 +358,11 @@ def _fly(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from .replay import ReplayError, format_report, replay
 
+    if args.log.endswith(".ulg"):  # a PX4 flight: through the real daemon, in lockstep
+        if args.against is not None:
+            raise _UsageError("--against: not for a PX4 flight log")
+        return _fly_ulog(args, Path(args.log), lockstep=True)
+
     report_json = _output_path(args.json, "--json") if args.json not in (None, "-") else None
     try:
         report = replay(
@@ -339,6 +396,22 @@ def _plot(args: argparse.Namespace) -> int:
         print(f"ihmpc plot: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print(args.output)
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from .ulog_export import ExportError, export_ulog, find_tick_log, format_summary
+
+    try:  # the input before the output: a missing log creates no folder for the result
+        log = find_tick_log(args.log)
+    except ExportError as exc:
+        raise _UsageError(str(exc)) from None
+    output = _output_path(args.ulog, "--ulog")
+    try:
+        summary = export_ulog(log, output, config=args.config)
+    except ExportError as exc:
+        raise _UsageError(str(exc)) from None
+    print(format_summary(summary))
     return 0
 
 
@@ -426,14 +499,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="MAVLink 2 signing on the link (a fresh key; the SITL signs with pymavlink's code)",
     )
+    fly.add_argument(
+        "--ulog",
+        default=None,
+        metavar="FLIGHT.ulg",
+        help="replay a PX4 flight log open loop instead of a scenario (docs/ulog.md)",
+    )
+    fly.add_argument(
+        "--ulog-origin",
+        choices=("first", "log"),
+        default="first",
+        help="--ulog: the first state's north/east at 0, 0 (first) or as logged (log)",
+    )
     fly.set_defaults(func=_fly)
 
     replay = sub.add_parser(
         "replay",
         help="feed a recorded flight to the controller and compare the inputs",
-        description="Replay a log folder, tick log (.ihtl) or .tlog through a fresh controller.",
+        description="Replay a log folder, tick log (.ihtl) or .tlog through a fresh controller;"
+        " or a PX4 flight log (.ulg) through ihmpc-sitl and ihmpcd in lockstep (docs/ulog.md).",
     )
-    replay.add_argument("log", help="log folder, .ihtl or .tlog")
+    replay.add_argument("log", help="log folder, .ihtl, .tlog, or a PX4 flight log .ulg")
     replay.add_argument("--against", default=None, help="compare with this log's inputs instead")
     replay.add_argument(
         "--tolerance", type=float, default=DEFAULT_TOLERANCE_N, help="largest deviation, N"
@@ -446,12 +532,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     replay.add_argument("--config", default=None, help="controller TOML (default: see docs)")
     replay.add_argument("--json", default=None, metavar="FILE", help="report as JSON")
+    ulog_group = replay.add_argument_group(
+        "a PX4 flight log (FLIGHT.ulg): streamed through ihmpc-sitl into ihmpcd in lockstep"
+    )
+    ulog_group.add_argument("--log-dir", default=None, help="keep the logs here")
+    ulog_group.add_argument("--duration", type=float, default=None, help="s of the log to play")
+    ulog_group.add_argument(
+        "--ulog-origin", choices=("first", "log"), default="first", help="as ihmpc fly's"
+    )
     replay.set_defaults(func=_replay)
 
     plot = sub.add_parser("plot", help="a flight's figure (paper Fig. 4 style)")
     plot.add_argument("log_dir", help="log folder (ihmpc fly --log-dir)")
     plot.add_argument("-o", "--output", required=True, help="PNG file")
     plot.set_defaults(func=_plot)
+
+    export = sub.add_parser(
+        "export",
+        help="a tick log as a ULog file for PX4's tools (docs/ulog.md)",
+        description="Export a tick log (.ihtl, or a log folder holding one) as a ULog file.",
+    )
+    export.add_argument("log", help="tick log (.ihtl) or log folder (ihmpc fly --log-dir)")
+    export.add_argument("--ulog", required=True, metavar="OUT.ulg", help="the ULog file")
+    export.add_argument(
+        "--config", default=None, help="daemon TOML, if the tick log does not carry its text"
+    )
+    export.set_defaults(func=_export)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     from configs.files import os_error_text

@@ -117,6 +117,12 @@ class FlightSpec:
     signing : bool
         MAVLink 2 signing on the link: a fresh key (``mavlink.key`` in the log folder, mode
         0600) for the SITL's ``--signing-key`` and the daemon's ``[mavlink] signing_key_file``.
+    ulog : Path or None
+        Replay this PX4 flight log instead of simulating (the SITL's ``--ulog``, open loop;
+        docs/ulog.md): ``scenario`` is not used, ``duration_s`` cuts the log (None: all of it),
+        the daemon runs without the OFFBOARD handshake (the log's modes are the flight's).
+    ulog_origin : str
+        The SITL's ``--ulog-origin``: ``"first"`` or ``"log"``.
     """
 
     scenario: str
@@ -129,6 +135,8 @@ class FlightSpec:
     tick_on_state: bool | None = None
     output: str = "mavlink"
     signing: bool = False
+    ulog: Path | None = None
+    ulog_origin: str = "first"
 
 
 @dataclass(frozen=True)
@@ -214,15 +222,19 @@ def write_toml(document: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def derive_daemon_config(config: Path, out: Path, *, signing_key: Path | None = None) -> Path:
-    """The vehicle config with ``[offboard] enable = true``, written to ``out``.
+def derive_daemon_config(
+    config: Path, out: Path, *, signing_key: Path | None = None, offboard: bool = True
+) -> Path:
+    """The vehicle config with ``[offboard] enable = true`` (``offboard``), written to ``out``.
 
     The daemon then streams setpoints and asks the (emulated) PX4 for OFFBOARD; it does not
-    arm (the SITL starts armed). With ``signing_key``, ``[mavlink] signing_key_file`` is that
-    file. Everything else is the file as given.
+    arm (the SITL starts armed). A replayed log is open loop: ``offboard = False`` leaves the
+    handshake off (the file's own ``[offboard]`` is overridden either way). With
+    ``signing_key``, ``[mavlink] signing_key_file`` is that file. Everything else is the file
+    as given.
     """
     document = read_toml(config)
-    document.setdefault("offboard", {})["enable"] = True
+    document.setdefault("offboard", {})["enable"] = offboard
     if signing_key is not None:
         document.setdefault("mavlink", {})["signing_key_file"] = str(signing_key)
     return write_toml(document, out)
@@ -339,6 +351,24 @@ def _child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
 
 
+def _ulog_duration(spec: FlightSpec) -> float:
+    """A replay's length, s: the log's states (read now: a bad log is one line), or less."""
+    from sitl.ulog_flight import UlogError
+    from sitl.ulog_player import load_for_replay
+
+    assert spec.ulog is not None
+    if spec.output != "mavlink":
+        raise FlightError(f"{spec.ulog}: a replayed log has no CAN bus (output mavlink only)")
+    if spec.ulog_origin not in ("first", "log"):
+        raise FlightError(f"ulog origin {spec.ulog_origin!r}: not first or log")
+    try:
+        flight = load_for_replay(spec.ulog)
+    except (UlogError, OSError) as exc:
+        raise FlightError(str(exc)) from None
+    full = flight.duration_s()
+    return full if spec.duration_s is None else min(full, spec.duration_s)
+
+
 def check_spec(spec: FlightSpec) -> float:
     """Check a flight before flying it; the scenario time to fly, s.
 
@@ -356,13 +386,16 @@ def check_spec(spec: FlightSpec) -> float:
     from daemon.config import load_config
     from sitl.scenario_file import ScenarioError, resolve_scenario
 
-    try:
-        scenario = resolve_scenario(spec.scenario)
-    except ScenarioError as exc:
-        raise FlightError(str(exc)) from None
     if spec.output not in OUTPUTS:
         raise FlightError(f"output {spec.output!r}: not one of {', '.join(OUTPUTS)}")
-    duration = spec.duration_s if spec.duration_s is not None else scenario.duration_s
+    if spec.ulog is not None:
+        duration = _ulog_duration(spec)
+    else:
+        try:
+            scenario = resolve_scenario(spec.scenario)
+        except ScenarioError as exc:
+            raise FlightError(str(exc)) from None
+        duration = spec.duration_s if spec.duration_s is not None else scenario.duration_s
     if not duration > 0:
         raise FlightError(f"duration {duration!r} s: must be > 0")
     try:
@@ -409,11 +442,18 @@ def fly(
     except ConfigError as exc:
         raise FlightError(f"log folder {exc}") from None
     config = spec.config.resolve()
-    for stale in (*log_dir.glob("*.ihtl"), *log_dir.glob("*.tlog"), *log_dir.glob("ihmpcd-*.log")):
+    for stale in (
+        *log_dir.glob("*.ihtl"),
+        *log_dir.glob("*.events"),
+        *log_dir.glob("*.tlog"),
+        *log_dir.glob("ihmpcd-*.log"),
+    ):
         stale.unlink()  # one flight per folder: the readers take the only tick log
     key = write_signing_key(log_dir / "mavlink.key") if spec.signing else None
     try:
-        daemon_cfg = derive_daemon_config(config, log_dir / DAEMON_CONFIG_NAME, signing_key=key)
+        daemon_cfg = derive_daemon_config(
+            config, log_dir / DAEMON_CONFIG_NAME, signing_key=key, offboard=spec.ulog is None
+        )
     except ConfigError as exc:
         raise FlightError(str(exc)) from None
     link_dir = Path(tempfile.mkdtemp(prefix="ihmpc-fly-"))
@@ -425,16 +465,22 @@ def fly(
         if can_link is None
         else ["--output", "can", "--can-interface", "slcan", "--can-channel", str(can_link)]
     )
+    what = (
+        ["--ulog", str(spec.ulog.resolve()), "--ulog-origin", spec.ulog_origin]
+        if spec.ulog is not None
+        else ["--scenario", _sitl_scenario(spec.scenario)]
+    )
     sitl_cmd = [
         python, "-m", "sitl", "--link", str(link), "--config", str(config),
-        "--scenario", _sitl_scenario(spec.scenario), "--duration", repr(duration),
+        *what, "--duration", repr(duration),
         "--seed", str(spec.seed), "--log-dir", str(log_dir),
         # Real time: the SITL's own --engage-timeout restarts its real-time clock anchor once
         # OFFBOARD engages (sitl/__main__.py runs the runner twice; RealTimeRunner.run takes
         # t0 = now each time), which freezes the sim for engage-timeout s of wall time. So in
         # real time the engage timeout is enforced here, from truth.csv, instead.
-        *(["--engage-timeout", repr(spec.engage_timeout_s), "--lockstep"] if spec.lockstep
-          else []),
+        *(["--lockstep"] if spec.lockstep else []),
+        *(["--engage-timeout", repr(spec.engage_timeout_s)]
+          if spec.lockstep and spec.ulog is None else []),
         *can_sitl,
         *([] if key is None else ["--signing-key", str(key)]),
         *spec.sitl_args,
@@ -448,6 +494,7 @@ def fly(
     meta: dict[str, Any] = {
         **asdict(spec),
         "config": str(config),
+        "ulog": None if spec.ulog is None else str(spec.ulog.resolve()),
         "duration_s": duration,
         "sitl_command": sitl_cmd,
         "daemon_command": daemon_cmd,
@@ -498,7 +545,7 @@ def fly(
                 if time.monotonic() - t0 > budget_s:
                     raise FlightError(f"the flight took more than {budget_s:.0f} s of wall time")
                 now = time.monotonic()
-                if now - last_progress >= 0.25:
+                if now - last_progress >= 0.25 and spec.ulog is None:
                     last_progress = now
                     p = read_progress(log_dir / "truth.csv", duration)
                     if p is not None and progress is not None:

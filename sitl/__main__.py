@@ -21,6 +21,8 @@ from types import FrameType
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import numpy as np
+
 from configs import files
 from configs.vehicle import load_vehicle_params
 from mpc.models.flying_platform import FlyingPlatform
@@ -82,6 +84,28 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="sign and check MAVLink 2 with this 32-byte key (raw or hex; pymavlink's signing)",
     )
+    replay = parser.add_argument_group("replaying a PX4 flight log (sitl/ulog_player.py)")
+    replay.add_argument(
+        "--ulog",
+        type=Path,
+        default=None,
+        metavar="FLIGHT.ulg",
+        help="stream this flight's estimated state, modes and set-points instead of simulating"
+        " (open loop; --duration cuts it)",
+    )
+    replay.add_argument(
+        "--ulog-origin",
+        choices=("first", "log"),
+        default="first",
+        help="first: the first state's north/east at 0, 0 (default); log: positions as logged",
+    )
+    replay.add_argument(
+        "--ulog-setpoint-lag",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="without logged set-points, the set-point is the position this long before",
+    )
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -102,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
+    if args.ulog is not None:
+        return _replay_main(args)
     try:
         cfg = _configure(args)
         model = FlyingPlatform(load_vehicle_params(args.config))
@@ -217,6 +243,89 @@ def main(argv: list[str] | None = None) -> int:
         if can_bus is not None:
             logger.info("can %s slcan %s", can_bus.stats, can_bus.adapter.counters)
     return status
+
+
+def _replay_main(args: argparse.Namespace) -> int:
+    """``--ulog``: a flight log played over the link by :class:`sitl.ulog_player.LogPlayer`."""
+    from sitl.ulog_flight import UlogError
+    from sitl.ulog_player import LogPlayer, load_for_replay
+
+    if args.can_link is not None:
+        print("ihmpc-sitl: --ulog: a replayed log has no CAN bus (--can-link)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        cfg = _configure(args)
+        period = cfg.physics.control_period_s
+        # One step is one control period: a log is played, not integrated.
+        cfg = dataclasses.replace(
+            cfg, physics=dataclasses.replace(cfg.physics, rate_hz=1.0 / period)
+        )
+        flight = load_for_replay(args.ulog, setpoint_lag_s=args.ulog_setpoint_lag)
+        key = None if args.signing_key is None else read_signing_key(args.signing_key)
+    except (OSError, ValueError, KeyError) as exc:  # UlogError is a ValueError: one line
+        text = str(exc) if isinstance(exc, UlogError) else f"{args.ulog}: {exc}"
+        print(f"ihmpc-sitl: {text}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.log_dir is not None:
+        try:
+            files.writable_dir(args.log_dir)
+        except files.ConfigError as exc:
+            print(f"ihmpc-sitl: --log-dir {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    shift = (0.0, 0.0, 0.0)
+    if args.ulog_origin == "first":
+        p0 = flight.position_ned_m[0]
+        shift = (-float(p0[0]), -float(p0[1]), 0.0) if np.isfinite(p0[:2]).all() else shift
+    for line in flight.summary().splitlines():
+        logger.info("ulog: %s", line)
+    stop = False
+
+    def _on_signal(signum: int, _frame: FrameType | None) -> None:
+        nonlocal stop
+        logger.info("signal %d: stopping", signum)
+        stop = True
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    player = LogPlayer(
+        flight,
+        config=cfg,
+        lockstep=args.lockstep,
+        origin_shift_ned_m=shift,
+        log_dir=args.log_dir,
+        signing_key=key,
+    )
+    try:
+        link = PtyLink(args.link, stats=player.link_stats)
+    except OSError as exc:
+        player.close()
+        print(
+            f"ihmpc-sitl: --link {args.link}: cannot create: {exc.strerror or exc}", file=sys.stderr
+        )
+        return EXIT_USAGE
+    clock = "lockstep" if args.lockstep else "realtime"
+    print(
+        f"ihmpc-sitl: link {link.link_path} -> {link.slave_name} ({cfg.link.baud} baud, {clock},"
+        f" replaying {args.ulog.name}: {flight.duration_s():.2f} s of PX4 {flight.px4_version})",
+        flush=True,
+    )
+    runner = (LockstepRunner if args.lockstep else RealTimeRunner)(player, link, lambda: stop)
+    gc.collect()
+    gc.freeze()
+    try:
+        runner.run(max_time_s=args.duration)
+    finally:
+        link.close()
+        player.close()
+        logger.info(
+            "t=%.3f done: %s; %s link %s codec %s",
+            player.time_s,
+            runner.summary(),
+            player.summary(),
+            player.link_stats,
+            player.codec.stats,
+        )
+    return EXIT_OK
 
 
 if __name__ == "__main__":
