@@ -70,6 +70,9 @@ class ReplayTransition:
     new: str
     reason: str
     cause: str
+    cause_kind: str = "daemon"
+    """``state gap``, ``log silent``, ``logger dropout``, ``estimator reset``, ``end of states``
+    or ``daemon``."""
 
 
 @dataclass(frozen=True)
@@ -160,27 +163,30 @@ def _player_setpoints(folder: Path) -> int:
     return -1
 
 
-def _cause(t_log_us: int, flight: Any, reason: str) -> str:
-    """What in the log explains a transition at ``t_log_us`` (module docstring): a gap it lies
-    in, else a reset just before it, else a gap that ended just before it, else the daemon."""
+def _cause(t_log_us: int, flight: Any, reason: str) -> tuple[str, str]:
+    """What in the log explains a transition at ``t_log_us`` (module docstring), as (kind,
+    text): a gap it lies in, else a reset just before it, else a gap that ended just before it,
+    else the daemon."""
 
-    def gap_text(gap: Any) -> str:
+    def gap_cause(gap: Any) -> tuple[str, str]:
         ms = (gap.end_us - gap.start_us) * 1e-3
         what = {"state": "state gap", "silent": "log silent", "dropout": "logger dropout"}
-        return f"{what.get(gap.kind, gap.kind)} {ms:.0f} ms at {gap.start_us * 1e-6:.3f} s"
+        kind = what.get(gap.kind, gap.kind)
+        return kind, f"{kind} {ms:.0f} ms at {gap.start_us * 1e-6:.3f} s"
 
     for gap in flight.gaps:
         if gap.start_us < t_log_us <= gap.end_us:
-            return gap_text(gap)
+            return gap_cause(gap)
     for reset in flight.resets:
         if 0 <= t_log_us - reset.time_us <= round(RESET_WINDOW_S * 1e6):
-            return f"estimator reset ({', '.join(reset.kinds)}) at {reset.time_us * 1e-6:.3f} s"
+            kinds = ", ".join(reset.kinds)
+            return "estimator reset", f"estimator reset ({kinds}) at {reset.time_us * 1e-6:.3f} s"
     for gap in flight.gaps:
         if gap.end_us < t_log_us <= gap.end_us + round(CAUSE_WINDOW_S * 1e6):
-            return gap_text(gap)
+            return gap_cause(gap)
     if t_log_us > int(flight.time_us[-1]):
-        return "end of the log's states"
-    return f"daemon: {reason}"
+        return "end of states", "end of the log's states"
+    return "daemon", f"daemon: {reason}"
 
 
 def _anchor(flight: Any, records: Any) -> tuple[int, float]:
@@ -252,17 +258,15 @@ def report(folder: Path) -> UlogReport:
         }
         for i, name in enumerate(_INPUT_NAMES)
     }
-    transitions = [
-        ReplayTransition(
-            log_us(float(e["t_s"])) * 1e-6,
-            str(e.get("old")),
-            str(e.get("new")),
-            str(e.get("reason", "")),
-            _cause(log_us(float(e["t_s"])), flight, str(e.get("reason", ""))),
+    transitions = []
+    for e in events:
+        if e.get("kind") != "transition":
+            continue
+        t_us, reason = log_us(float(e["t_s"])), str(e.get("reason", ""))
+        kind, cause = _cause(t_us, flight, reason)
+        transitions.append(
+            ReplayTransition(t_us * 1e-6, str(e.get("old")), str(e.get("new")), reason, cause, kind)
         )
-        for e in events
-        if e.get("kind") == "transition"
-    ]
     kinds = [e.get("kind") for e in events]
     notes = list(flight.notes)
     if flight.end_us > int(flight.time_us[-1]) + 1_000_000:
@@ -313,6 +317,32 @@ def report(folder: Path) -> UlogReport:
     )
 
 
+MAX_PRINTED_TRANSITIONS = 30
+"""Above this many, the terminal shows the first 20 and the last 5 (``--json`` has them all)."""
+
+
+def _by_cause(transitions: list[ReplayTransition]) -> str:
+    """`` (by cause: state gap 12, estimator reset 1, daemon 3)``, the kind of each cause."""
+    counts: dict[str, int] = {}
+    for t in transitions:
+        counts[t.cause_kind] = counts.get(t.cause_kind, 0) + 1
+    return " (by cause: " + ", ".join(f"{k} {n}" for k, n in counts.items()) + ")" if counts else ""
+
+
+def _transition_lines(transitions: list[ReplayTransition]) -> list[str]:
+    def line(t: ReplayTransition) -> str:
+        return f"  {t.log_time_s:9.3f} s  {t.old} -> {t.new}: {t.reason}  [{t.cause}]"
+
+    if len(transitions) <= MAX_PRINTED_TRANSITIONS:
+        return [line(t) for t in transitions]
+    hidden = len(transitions) - 25
+    return [
+        *(line(t) for t in transitions[:20]),
+        f"  … {hidden} more (all of them in --json)",
+        *(line(t) for t in transitions[-5:]),
+    ]
+
+
 def format_report(r: UlogReport) -> str:
     """The report for a terminal."""
 
@@ -349,11 +379,8 @@ def format_report(r: UlogReport) -> str:
         f"latency ms p50/p99/max  {pct(r.latency_ms)}",
         f"set-points              sent {r.setpoints['sent']}, accepted changes"
         f" {r.setpoints['accepted_changes']}, refused {r.setpoints['refused']}",
-        f"transitions             {len(r.transitions)}",
-        *(
-            f"  {t.log_time_s:9.3f} s  {t.old} -> {t.new}: {t.reason}  [{t.cause}]"
-            for t in r.transitions
-        ),
+        f"transitions             {len(r.transitions)}" + _by_cause(r.transitions),
+        *_transition_lines(r.transitions),
         "inputs (N, sent ticks)  min / mean / max",
         *(
             f"  {name:<8} {v['min']:9.3f} {v['mean']:9.3f} {v['max']:9.3f}"

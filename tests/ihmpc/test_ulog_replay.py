@@ -101,8 +101,8 @@ def test_gaps_and_a_reset_reach_the_supervisor_as_on_a_real_link(tmp_path: Path)
         ("HOLD", "FAILSAFE"),
     ]
     tr = r["transitions"]
-    for i in (2, 3, 4, 5, 6):
-        assert tr[i]["cause"].startswith("state gap"), tr[i]
+    kinds = [t["cause_kind"] for t in tr]
+    assert kinds == ["daemon"] * 2 + ["state gap"] * 5 + ["estimator reset"] * 2
     assert tr[2]["cause"].startswith("state gap 1") and tr[4]["cause"].startswith("state gap 5")
     assert "state" in tr[2]["reason"] and "old" in tr[2]["reason"]
     # On the log's clock: stale (> 35 ms) at the first tick 40 ms after the last ODOMETRY,
@@ -122,6 +122,21 @@ def test_gaps_and_a_reset_reach_the_supervisor_as_on_a_real_link(tmp_path: Path)
     span_s = r["state_span_s"][1] - r["state_span_s"][0]
     assert len(ticks) == round(span_s * 1e6) // 10_000 + 1
     assert r["ticks_by_mode"]["FAILSAFE"] > 0 and r["ticks_by_mode"]["HOLD"] > 0
+
+
+def test_a_long_list_of_transitions_is_cut_on_the_terminal_not_in_the_json() -> None:
+    from ihmpc.ulog_report import ReplayTransition, _by_cause, _transition_lines
+
+    many = [
+        ReplayTransition(
+            float(i), "ACTIVE", "HOLD", "state 40 ms old", f"state gap {i}", "state gap"
+        )
+        for i in range(40)
+    ]
+    lines = _transition_lines(many)
+    assert len(lines) == 26 and "15 more" in lines[20]
+    assert lines[0].strip().startswith("0.000 s") and lines[-1].strip().startswith("39.000 s")
+    assert _by_cause(many) == " (by cause: state gap 40)"
 
 
 def test_a_log_without_the_topics_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
