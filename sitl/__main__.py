@@ -110,6 +110,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StopFlag:
+    """Raised by SIGTERM and SIGINT; the runners poll it (``stop()``)."""
+
+    def __init__(self) -> None:
+        self.stopping = False
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        logger.info("signal %d: stopping", signum)
+        self.stopping = True
+
+    def __call__(self) -> bool:
+        return self.stopping
+
+
+def _log_dir_ok(args: argparse.Namespace) -> bool:
+    """``--log-dir``, if given, created and probed before anything starts (else one line)."""
+    if args.log_dir is None:
+        return True
+    try:
+        files.writable_dir(args.log_dir)
+    except files.ConfigError as exc:
+        print(f"ihmpc-sitl: --log-dir {exc}", file=sys.stderr)
+        return False
+    return True
+
+
 def _configure(args: argparse.Namespace) -> SitlConfig:
     """The SITL file with the flags applied, re-validated (``file (command line): link.baud``)."""
     path = args.sitl_config if args.sitl_config is not None else files.sitl_config_path()
@@ -138,22 +166,10 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"ihmpc-sitl: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    if args.log_dir is not None:  # created and probed before anything starts
-        try:
-            files.writable_dir(args.log_dir)
-        except files.ConfigError as exc:
-            print(f"ihmpc-sitl: --log-dir {exc}", file=sys.stderr)
-            return EXIT_USAGE
+    if not _log_dir_ok(args):
+        return EXIT_USAGE
 
-    stop = False
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        nonlocal stop
-        logger.info("signal %d: stopping", signum)
-        stop = True
-
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    stop = _StopFlag()
 
     try:
         log = TruthLog(args.log_dir) if args.log_dir is not None else None
@@ -213,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
             " ESCs 20-22, servo 30)",
             flush=True,
         )
-    runner = runner_cls(sim, link, lambda: stop, can_link)
+    runner = runner_cls(sim, link, stop, can_link)
     # Everything long-lived exists now: move it out of the collector's reach, so that a full
     # collection no longer stalls the real-time loop by tens of ms (docs/sitl.md).
     gc.collect()
@@ -221,10 +237,10 @@ def main(argv: list[str] | None = None) -> int:
     status = EXIT_OK
     try:
         runner.run(max_time_s=args.engage_timeout)
-        if args.engage_timeout is not None and sim.engaged_s is None and not stop:
+        if args.engage_timeout is not None and sim.engaged_s is None and not stop():
             logger.error("OFFBOARD (or CAN) not engaged within %.1f s", args.engage_timeout)
             status = EXIT_NOT_ENGAGED
-        elif args.engage_timeout is not None and not stop and not sim.finished:
+        elif args.engage_timeout is not None and not stop() and not sim.finished:
             runner.run()
     finally:
         link.close()
@@ -266,27 +282,15 @@ def _replay_main(args: argparse.Namespace) -> int:
         text = str(exc) if isinstance(exc, UlogError) else f"{args.ulog}: {exc}"
         print(f"ihmpc-sitl: {text}", file=sys.stderr)
         return EXIT_USAGE
-    if args.log_dir is not None:
-        try:
-            files.writable_dir(args.log_dir)
-        except files.ConfigError as exc:
-            print(f"ihmpc-sitl: --log-dir {exc}", file=sys.stderr)
-            return EXIT_USAGE
+    if not _log_dir_ok(args):
+        return EXIT_USAGE
     shift = (0.0, 0.0, 0.0)
     if args.ulog_origin == "first":
         p0 = flight.position_ned_m[0]
         shift = (-float(p0[0]), -float(p0[1]), 0.0) if np.isfinite(p0[:2]).all() else shift
     for line in flight.summary().splitlines():
         logger.info("ulog: %s", line)
-    stop = False
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        nonlocal stop
-        logger.info("signal %d: stopping", signum)
-        stop = True
-
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    stop = _StopFlag()
     player = LogPlayer(
         flight,
         config=cfg,
@@ -309,7 +313,7 @@ def _replay_main(args: argparse.Namespace) -> int:
         f" replaying {args.ulog.name}: {flight.duration_s():.2f} s of PX4 {flight.px4_version})",
         flush=True,
     )
-    runner = (LockstepRunner if args.lockstep else RealTimeRunner)(player, link, lambda: stop)
+    runner = (LockstepRunner if args.lockstep else RealTimeRunner)(player, link, stop)
     gc.collect()
     gc.freeze()
     try:

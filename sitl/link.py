@@ -26,8 +26,12 @@ import termios
 import tty
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from sitl.config import LinkConfig
 
 logger = logging.getLogger(__name__)
 
@@ -219,6 +223,35 @@ class UartRx:
     def next_due_s(self) -> float | None:
         """When the next received bytes reach the parser, or None."""
         return self._queue[0][0] if self._queue else None
+
+
+def uarts(
+    link: LinkConfig,
+    *,
+    lockstep: bool,
+    tx_seed: np.random.SeedSequence,
+    rx_seed: np.random.SeedSequence,
+    stats: LinkStats,
+) -> tuple[UartTx, UartRx]:
+    """The two directions of the UART ``[link]`` describes (lockstep: no wire delay, no RX
+    latency; the buffer, its drops and the corruption all the same)."""
+    tx = UartTx(
+        bytes_per_s=link.bytes_per_s,
+        buffer_bytes=link.tx_buffer_bytes,
+        latency_s=link.latency_ms * 1e-3,
+        corrupt_rate=link.corrupt_rate,
+        rng=np.random.default_rng(tx_seed),
+        stats=stats,
+        wire_delay=not lockstep,
+    )
+    rx = UartRx(
+        bytes_per_s=link.bytes_per_s,
+        latency_s=0.0 if lockstep else link.latency_ms * 1e-3,
+        corrupt_rate=link.corrupt_rate,
+        rng=np.random.default_rng(rx_seed),
+        stats=stats,
+    )
+    return tx, rx
 
 
 class PtyLink:

@@ -23,7 +23,7 @@ from mpc.models.flying_platform import FlyingPlatform
 from sitl.codec import MavlinkCodec
 from sitl.config import SitlConfig
 from sitl.hold import HoldController
-from sitl.link import LinkStats, UartRx, UartTx
+from sitl.link import LinkStats, uarts
 from sitl.modes import FlightMode
 from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer
 from sitl.plant import NO_DISTURBANCE, Disturbance, Plant
@@ -146,22 +146,8 @@ class Simulation:
             GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing_key=signing_key, link_id=1
         )
         self.link_stats = LinkStats()
-        link = config.link
-        self.uart_tx = UartTx(
-            bytes_per_s=link.bytes_per_s,
-            buffer_bytes=link.tx_buffer_bytes,
-            latency_s=link.latency_ms * 1e-3,
-            corrupt_rate=link.corrupt_rate,
-            rng=np.random.default_rng(tx_seq),
-            stats=self.link_stats,
-            wire_delay=not lockstep,
-        )
-        self.uart_rx = UartRx(
-            bytes_per_s=link.bytes_per_s,
-            latency_s=0.0 if lockstep else link.latency_ms * 1e-3,
-            corrupt_rate=link.corrupt_rate,
-            rng=np.random.default_rng(rx_seq),
-            stats=self.link_stats,
+        self.uart_tx, self.uart_rx = uarts(
+            config.link, lockstep=lockstep, tx_seed=tx_seq, rx_seed=rx_seq, stats=self.link_stats
         )
         self._pending: collections.deque[mavlink2.MAVLink_message] = collections.deque()
         self.beacons = 0
