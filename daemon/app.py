@@ -44,6 +44,7 @@ from daemon.loop import ControlLoop
 from daemon.mavlink_role import MavlinkRole
 from daemon.notify import Notifier
 from daemon.output import MavlinkOutput, Output
+from daemon.px4_params import RotorGeometry, geometry_wanted
 from daemon.recorder import Recorder
 from daemon.scheduler import LockstepTicker, SimClock, make_ticker
 from daemon.signing import Signing, load_key
@@ -53,6 +54,22 @@ from daemon.ticklog import STATUS_CODES
 from daemon.transport import SerialTransport
 
 logger = logging.getLogger(__name__)
+
+
+def rotor_geometry(model: Any) -> list[RotorGeometry] | None:
+    """A multirotor model's rotors in PX4's ``CA_ROTORi_*`` terms (None: not a multirotor).
+
+    Duck-typed on ``rotor_positions_frd_m`` (N, 3) and ``rotor_km`` (N,), so that the daemon
+    depends on no vehicle class.
+    """
+    positions = getattr(model, "rotor_positions_frd_m", None)
+    km = getattr(model, "rotor_km", None)
+    if positions is None or km is None:
+        return None
+    return [
+        RotorGeometry((float(p[0]), float(p[1]), float(p[2])), float(k))
+        for p, k in zip(positions, km, strict=True)
+    ]
 
 
 def _config_text(path: object) -> str | None:
@@ -159,6 +176,8 @@ class Daemon:
         )
         ticker = self.ticker
         self.estimator = StateEstimator(cfg.mavlink.state_source, lockstep=self.lockstep)
+        # A multirotor's rotors, checked against the autopilot's CA_ROTOR_* (None: not one).
+        self.rotors = rotor_geometry(getattr(controller, "model", None))
         self._sim_anchor: tuple[float, float] | None = None
         self._state_wall_rx_s = math.nan
         self.mavlink = MavlinkRole(
@@ -181,6 +200,7 @@ class Daemon:
             sim_clock=self.sim_clock,
             on_beacon=ticker.beacon if isinstance(ticker, LockstepTicker) else None,
             on_state_wall=self._note_state_wall,
+            extra_params=None if self.rotors is None else geometry_wanted(len(self.rotors)),
         )
         self.supervisor = Supervisor.from_config(cfg.supervisor)
         self.core = ControlCore(
@@ -190,6 +210,8 @@ class Daemon:
             plausibility=Plausibility.from_config(cfg.supervisor),
             reference=cfg.reference,
         )
+        if self.rotors is not None:  # not before the autopilot's geometry has been compared
+            self.core.inhibited = "waiting for the autopilot's rotor geometry (CA_ROTOR_*)"
         self.can: CanBackend | None = None
         self.output: Output
         if cfg.output.backend == "can":
@@ -315,13 +337,23 @@ class Daemon:
             shown or "none",
             f" (no answer: {', '.join(missing)})" if missing else "",
         )
-        for f in px4_params.check(
+        findings = px4_params.check(
             values,
             hold_max_s=self.cfg.supervisor.hold_max_s,
             autopilot_system_id=self.cfg.mavlink.autopilot_system_id,
-        ):
-            logger.warning("%s", f.text)
-            self.mavlink.send_statustext(4, "ihmpcd: " + f.short)
+        )
+        if self.rotors is not None:
+            geometry = px4_params.check_geometry(values, self.rotors)
+            findings += geometry
+            blocking = [f for f in geometry if f.blocking]
+            self.core.inhibited = (
+                None if not blocking else "rotor geometry: " + "; ".join(f.short for f in blocking)
+            )
+            if not blocking and not any(f.param == "CA_ROTOR_COUNT" for f in geometry):
+                logger.info("autopilot rotor geometry matches the configuration's")
+        for f in findings:
+            logger.log(logging.ERROR if f.blocking else logging.WARNING, "%s", f.text)
+            self.mavlink.send_statustext(2 if f.blocking else 4, "ihmpcd: " + f.short)
 
     def _note_state_wall(self, t_wall_s: float) -> None:
         self._state_wall_rx_s = t_wall_s

@@ -116,6 +116,8 @@ class ControlCore:
         self.actuators = actuators
         self.supervisor = supervisor
         self.plausibility = plausibility
+        self.inhibited: str | None = None
+        """Why the daemon must not fly (``Supervisor.update``'s ``inhibited``); None: it may."""
         self.reference_config = reference
         self.setpoint = Setpoint(tuple(reference.position_ned_m), float(reference.yaw_rad))  # type: ignore[arg-type]
         self.reference_vector = np.zeros(12)
@@ -217,6 +219,7 @@ class ControlCore:
             controller_ok=self._controller_ok,
             plan_certified=self._plan_certified,
             implausible=implausible,
+            inhibited=self.inhibited,
         )
         mode = sup.mode
         if transition is not None and transition.new is Mode.FAILSAFE:
@@ -229,7 +232,7 @@ class ControlCore:
         u = None
         effective = None
         self._plan_certified = False
-        if fresh and implausible is None and mode is not Mode.WAIT_LINK:
+        if fresh and implausible is None and self.inhibited is None and mode is not Mode.WAIT_LINK:
             try:
                 u, sol = self.ctrl.step(self._x_ref, self.reference_vector, frame=self._frame)
             except Exception:

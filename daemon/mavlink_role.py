@@ -59,7 +59,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from daemon.codec import CodecCounters, MavlinkCodec
 from daemon.config import MavlinkConfig, OffboardConfig
 from daemon.core import POSITION_TARGET_YAW_IGNORE
-from daemon.px4_params import ParamReader
+from daemon.px4_params import WANTED, ParamReader
 from daemon.scheduler import SimClock
 from daemon.signing import Signing
 from daemon.state import (
@@ -203,6 +203,9 @@ class MavlinkRole:
     on_beacon : callable, optional
         Lockstep: ``on_beacon(t_s)`` on each autopilot SYSTEM_TIME (the simulator's clock
         beacon in a period without a state, :class:`daemon.scheduler.LockstepTicker`).
+    extra_params : dict, optional
+        Parameters to read besides :data:`daemon.px4_params.WANTED` (name → MAVLink type; a
+        multirotor's :func:`daemon.px4_params.geometry_wanted`).
     on_state_wall : callable, optional
         ``on_state_wall(t_read_s)`` before ``on_state``: the transport's read time of the new
         state (with ``sim_clock``, the wall time the latency is measured from).
@@ -231,6 +234,7 @@ class MavlinkRole:
         sim_clock: SimClock | None = None,
         on_beacon: Callable[[float], None] | None = None,
         on_state_wall: Callable[[float], None] | None = None,
+        extra_params: dict[str, int] | None = None,
     ) -> None:
         if not link_timeout_s > 0.0:
             raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
@@ -284,7 +288,7 @@ class MavlinkRole:
         self._streams_wanted = asyncio.Event()
         self._params_wanted = asyncio.Event()
         self._params_read = asyncio.Event()
-        self.params = ParamReader()
+        self.params = ParamReader({**WANTED, **(extra_params or {})})
         self._on_params = on_params
         self._pending: dict[int, asyncio.Future[int]] = {}
         self.stream_results: dict[int, CommandResult] = {}

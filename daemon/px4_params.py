@@ -13,6 +13,14 @@ open-loop prediction of the unstable vehicle, docs/daemon.md); a last setpoint h
 is worse than that prediction, so PX4's timeout should not be longer. ``COM_OBL_ACT`` (no RC) and
 ``COM_OBL_RC_ACT`` (with RC) say what PX4 then does; ``MAV_SYS_ID`` should be the system the
 daemon listens to.
+
+A multirotor's geometry (PX4 ≥ 1.14's control allocation): ``CA_ROTOR_COUNT`` and, per rotor i,
+``CA_ROTORi_PX/PY/PZ`` (position in the body FRD frame, m) and ``CA_ROTORi_KM`` (moment
+coefficient: yaw torque = KM · thrust). The MPC allocates rotor thrusts itself, so a vehicle whose
+rotors are not where the configuration says would be flown with a wrong model:
+:func:`check_geometry` compares them rotor by rotor and field by field, and a disagreement beyond
+the tolerance is *blocking* (the daemon refuses to fly). An autopilot without ``CA_ROTOR_COUNT``
+(PX4 ≤ 1.13, geometry in its mixer files) cannot be checked: said once, not blocking.
 """
 
 from __future__ import annotations
@@ -52,17 +60,39 @@ class Finding:
     """One line for the log."""
     short: str
     """At most 42 characters, for a STATUSTEXT after ``ihmpcd: ``."""
+    blocking: bool = False
+    """The daemon must not fly (a geometry that disagrees)."""
+
+
+GEOMETRY_FIELDS = ("PX", "PY", "PZ", "KM")
+"""Per rotor: position in body FRD (x, y, z), m, and the moment coefficient."""
+
+
+def geometry_wanted(n_rotors: int) -> dict[str, int]:
+    """The geometry parameters of an ``n_rotors`` multirotor, with their MAVLink types."""
+    out = {"CA_ROTOR_COUNT": MAV_PARAM_TYPE_INT32}
+    for i in range(n_rotors):
+        out.update({f"CA_ROTOR{i}_{f}": MAV_PARAM_TYPE_REAL32 for f in GEOMETRY_FIELDS})
+    return out
 
 
 class ParamReader:
-    """What has been read of :data:`WANTED` (the role sends the requests)."""
+    """What has been read of the wanted parameters (the role sends the requests).
 
-    def __init__(self) -> None:
+    Parameters
+    ----------
+    wanted : dict, optional
+        Name → MAVLink type; default :data:`WANTED` (plus :func:`geometry_wanted` for a
+        multirotor).
+    """
+
+    def __init__(self, wanted: dict[str, int] | None = None) -> None:
+        self.wanted = dict(WANTED if wanted is None else wanted)
         self.values: dict[str, float | int] = {}
 
     def missing(self) -> list[str]:
-        """Names not read yet, in :data:`WANTED`'s order."""
-        return [n for n in WANTED if n not in self.values]
+        """Names not read yet, in the wanted order."""
+        return [n for n in self.wanted if n not in self.values]
 
     def reset(self) -> None:
         """Forget everything (a reboot: the values may have changed)."""
@@ -71,7 +101,7 @@ class ParamReader:
     def on_param_value(self, name: str, value: float, param_type: int) -> bool:
         """Take one PARAM_VALUE; True when it was a wanted parameter."""
         name = name.rstrip("\x00")
-        if name not in WANTED:
+        if name not in self.wanted:
             return False
         self.values[name] = decode_value(value, param_type)
         return True
@@ -116,4 +146,94 @@ def check(
                 f"MAV_SYS_ID {int(sysid)} != config {autopilot_system_id}",
             )
         )
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class RotorGeometry:
+    """One rotor as the configuration has it (PX4's ``CA_ROTORi_*`` convention).
+
+    Attributes
+    ----------
+    position_frd_m : tuple of 3 floats
+        Position in the body FRD frame, m.
+    km : float
+        Moment coefficient: yaw torque about body z = ``km`` · thrust, m (sign as PX4's).
+    """
+
+    position_frd_m: tuple[float, float, float]
+    km: float
+
+
+POSITION_TOLERANCE_M = 0.01
+"""Rotor position disagreement tolerated between the autopilot and the configuration, m."""
+KM_TOLERANCE = 0.002
+"""Moment coefficient disagreement tolerated (PX4 defaults are 0.05, x500's 0.016), m."""
+
+
+def check_geometry(
+    values: dict[str, float | int],
+    rotors: list[RotorGeometry],
+    *,
+    position_tolerance_m: float = POSITION_TOLERANCE_M,
+    km_tolerance: float = KM_TOLERANCE,
+) -> list[Finding]:
+    """The autopilot's rotor geometry against the configuration's, rotor by rotor.
+
+    Returns nothing when they agree or the autopilot has no ``CA_ROTOR_COUNT`` (a non-blocking
+    finding says it was not checked); otherwise one blocking finding per disagreement, naming
+    the rotor (PX4's index, from 0) and the field: a count that differs, a field the autopilot
+    did not answer, a non-finite value, a position off by more than ``position_tolerance_m``
+    or a moment coefficient (sign included) off by more than ``km_tolerance``.
+    """
+    count = values.get("CA_ROTOR_COUNT")
+    if count is None:
+        return [
+            Finding(
+                "CA_ROTOR_COUNT",
+                "the autopilot has no CA_ROTOR_COUNT (PX4 < 1.14, geometry in its mixer): the"
+                " rotor geometry is not checked against the configuration",
+                "rotor geometry not checked (no CA_ROTOR_*)",
+            )
+        ]
+    if int(count) != len(rotors):
+        return [
+            Finding(
+                "CA_ROTOR_COUNT",
+                f"PX4 CA_ROTOR_COUNT = {int(count)} but the configuration has {len(rotors)}"
+                " rotors: refusing to fly",
+                f"CA_ROTOR_COUNT {int(count)} != config {len(rotors)}",
+                blocking=True,
+            )
+        ]
+    out: list[Finding] = []
+    for i, rotor in enumerate(rotors):
+        expected = (*rotor.position_frd_m, rotor.km)
+        for field_name, want in zip(GEOMETRY_FIELDS, expected, strict=True):
+            name = f"CA_ROTOR{i}_{field_name}"
+            got = values.get(name)
+            tol = km_tolerance if field_name == "KM" else position_tolerance_m
+            unit = "" if field_name == "KM" else " m"
+            if got is None or not math.isfinite(float(got)):
+                what = "no answer" if got is None else f"{got}"
+                out.append(
+                    Finding(
+                        name,
+                        f"PX4 {name}: {what}; the configuration's rotor {i} {field_name} ="
+                        f" {want:g}{unit}: refusing to fly",
+                        f"{name} unreadable",
+                        blocking=True,
+                    )
+                )
+            elif abs(float(got) - want) > tol:
+                out.append(
+                    Finding(
+                        name,
+                        f"PX4 {name} = {float(got):g}{unit} but the configuration's rotor {i}"
+                        f" {field_name} = {want:g}{unit} (tolerance {tol:g}{unit}): refusing to"
+                        " fly",
+                        f"{name} {float(got):.3g} != {want:.3g}",
+                        blocking=True,
+                    )
+                )
     return out

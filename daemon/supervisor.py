@@ -356,6 +356,7 @@ class Supervisor:
         controller_ok: bool = True,
         plan_certified: bool = True,
         implausible: str | None = None,
+        inhibited: str | None = None,
     ) -> Transition | None:
         """Advance the machine by one observation.
 
@@ -375,19 +376,28 @@ class Supervisor:
             taken as ``now_s``. The default (True) turns the plan timeout off.
         implausible : str or None
             None when the state is plausible, else why not (:meth:`Plausibility.check`).
+        inhibited : str or None
+            Why the daemon must not fly at all (the autopilot's rotor geometry disagrees with
+            the configuration, or has not been read yet), else None: no state is valid then,
+            WAIT_STATE and FAILSAFE are not left, and ACTIVE and HOLD end in FAILSAFE at once
+            (holding a prediction of a wrong model is no better than flying it).
 
         Returns
         -------
         Transition or None
         """
         fresh = self.is_fresh(state_age_s)
-        valid = fresh and implausible is None
+        valid = fresh and implausible is None and inhibited is None
         if plan_certified:
             self.plan_s = now_s
         mode = self.mode
         new: Mode | None = None
         reason = ""
-        if mode is Mode.WAIT_LINK:
+        if inhibited is not None and mode in (Mode.ACTIVE, Mode.HOLD):
+            new, reason = Mode.FAILSAFE, f"refusing to fly: {inhibited}"
+        elif inhibited is not None and mode in (Mode.WAIT_STATE, Mode.FAILSAFE) and link_up:
+            self.reason = f"refusing to fly: {inhibited}"  # announced by the loop's status
+        elif mode is Mode.WAIT_LINK:
             if link_up:
                 new, reason = Mode.WAIT_STATE, "autopilot heartbeat"
         elif mode is Mode.WAIT_STATE:

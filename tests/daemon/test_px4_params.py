@@ -19,8 +19,11 @@ from daemon.px4_params import (
     MAV_PARAM_TYPE_REAL32,
     WANTED,
     ParamReader,
+    RotorGeometry,
     check,
+    check_geometry,
     decode_value,
+    geometry_wanted,
 )
 
 
@@ -78,9 +81,10 @@ class _Px4:
             self.role.feed(frame_out, 100.0)
 
 
-def _role(px4: _Px4, got: list[Any]) -> MavlinkRole:
+def _role(px4: _Px4, got: list[Any], extra: dict[str, int] | None = None) -> MavlinkRole:
     link = MemoryLink(on_write=px4.on_write)
     role = MavlinkRole(
+        extra_params=extra,
         config=MavlinkConfig(command_timeout_s=0.01, command_retries=2),
         link=link,
         link_timeout_s=3.0,
@@ -135,3 +139,84 @@ def test_unanswered_names_are_retried_then_reported_missing() -> None:
     assert missing == ["COM_OBL_ACT", "COM_OBL_RC_ACT", "MAV_SYS_ID"]
     assert px4.requests.count("COM_OF_LOSS_T") == 1  # answered: not asked again
     assert px4.requests.count("MAV_SYS_ID") == 3  # once and two retries
+
+
+# --- a multirotor's geometry (PX4 >= 1.14 CA_ROTOR_*) ---------------------------------------
+
+# A quad X geometry (positions FRD, m; KM: yaw torque per N of thrust, sign as PX4 gives it).
+X500 = [
+    RotorGeometry((0.13, 0.22, 0.0), 0.016),
+    RotorGeometry((-0.13, -0.20, 0.0), 0.016),
+    RotorGeometry((0.13, -0.22, 0.0), -0.016),
+    RotorGeometry((-0.13, 0.20, 0.0), -0.016),
+]
+
+
+def _px4_geometry(rotors: list[RotorGeometry]) -> dict[str, float | int]:
+    values: dict[str, float | int] = {"CA_ROTOR_COUNT": len(rotors)}
+    for i, r in enumerate(rotors):
+        for name, v in zip(("PX", "PY", "PZ", "KM"), (*r.position_frd_m, r.km), strict=True):
+            values[f"CA_ROTOR{i}_{name}"] = v
+    return values
+
+
+def test_a_matching_geometry_passes_and_one_off_names_the_rotor_and_field() -> None:
+    assert check_geometry(_px4_geometry(X500), X500) == []
+    values = _px4_geometry(X500)
+    values["CA_ROTOR2_PY"] = -0.25  # 3 cm off
+    values["CA_ROTOR3_KM"] = 0.016  # the spin reversed
+    findings = check_geometry(values, X500)
+    assert [(f.param, f.blocking) for f in findings] == [
+        ("CA_ROTOR2_PY", True),
+        ("CA_ROTOR3_KM", True),
+    ]
+    assert "rotor 2 PY = -0.22 m" in findings[0].text and "-0.25" in findings[0].text
+    assert all(len(f.short) <= 42 for f in findings)
+    values["CA_ROTOR2_PY"] = -0.215  # within 1 cm
+    values["CA_ROTOR3_KM"] = -0.0165
+    assert check_geometry(values, X500) == []
+
+
+def test_a_count_unanswered_or_non_finite_field_blocks_and_no_ca_rotor_is_only_said() -> None:
+    (f,) = check_geometry({**_px4_geometry(X500), "CA_ROTOR_COUNT": 6}, X500)
+    assert f.blocking and "CA_ROTOR_COUNT = 6" in f.text and "4 rotors" in f.text
+    values = _px4_geometry(X500)
+    del values["CA_ROTOR1_PZ"]
+    values["CA_ROTOR0_PX"] = math.nan
+    assert [(f.param, f.blocking) for f in check_geometry(values, X500)] == [
+        ("CA_ROTOR0_PX", True),
+        ("CA_ROTOR1_PZ", True),
+    ]
+    (f,) = check_geometry({"COM_OF_LOSS_T": 0.2}, X500)  # PX4 <= 1.13: no CA_ROTOR_COUNT
+    assert f.param == "CA_ROTOR_COUNT" and not f.blocking and "not checked" in f.text
+
+
+def test_the_role_reads_the_geometry_with_the_other_parameters() -> None:
+    wanted = geometry_wanted(4)
+    assert len(wanted) == 1 + 4 * 4 and wanted["CA_ROTOR_COUNT"] == MAV_PARAM_TYPE_INT32
+    params = {name: (v, wanted[name]) for name, v in _px4_geometry(X500).items()} | {
+        "COM_OF_LOSS_T": (0.2, MAV_PARAM_TYPE_REAL32)
+    }
+    px4 = _Px4(params)
+    got: list[Any] = []
+    _run(_role(px4, got, wanted), px4, got)
+    ((values, missing),) = got
+    assert values["CA_ROTOR_COUNT"] == 4 and values["CA_ROTOR3_KM"] == pytest.approx(-0.016)
+    assert check_geometry(values, X500) == []
+    assert missing == ["COM_OBL_ACT", "COM_OBL_RC_ACT", "MAV_SYS_ID"]
+
+
+def test_a_model_with_rotors_gives_the_geometry_to_check_and_others_none() -> None:
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from daemon.app import rotor_geometry
+
+    model = SimpleNamespace(
+        rotor_positions_frd_m=np.array([r.position_frd_m for r in X500]),
+        rotor_km=np.array([r.km for r in X500]),
+    )
+    assert rotor_geometry(model) == X500
+    assert rotor_geometry(SimpleNamespace(n_inputs=9)) is None  # the Flying Platform: no rotors
+    assert rotor_geometry(None) is None

@@ -391,3 +391,23 @@ def test_limiter_burst_shows_a_normal_sequence_whole_and_cuts_a_flood() -> None:
 def test_limiter_interval_validated(bad: float) -> None:
     with pytest.raises(ValueError, match="min_interval_s"):
         EventLimiter(min_interval_s=bad)
+
+
+def test_an_inhibited_daemon_does_not_fly_and_stops_flying_at_once() -> None:
+    """A rotor geometry that disagrees with the autopilot's (or is not read yet): no state is
+    valid, WAIT_STATE and FAILSAFE are not left, ACTIVE ends in FAILSAFE without a HOLD."""
+    why = "rotor geometry: CA_ROTOR2_PY -0.25 != -0.22"
+    s = Supervisor(state_stale_s=0.03, hold_max_s=0.3)
+    s.update(0.0, link_up=True, state_age_s=None)
+    assert s.mode is Mode.WAIT_STATE
+    for k in range(1, 50):
+        assert s.update(0.01 * k, link_up=True, state_age_s=0.001, inhibited=why) is None
+    assert s.mode is Mode.WAIT_STATE and s.reason == f"refusing to fly: {why}"
+    t = s.update(0.6, link_up=True, state_age_s=0.001)  # the geometry agrees now
+    assert t is not None and t.new is Mode.ACTIVE
+    t = s.update(0.61, link_up=True, state_age_s=0.001, inhibited=why)
+    assert t is not None and (t.old, t.new) == (Mode.ACTIVE, Mode.FAILSAFE)
+    assert t.reason == f"refusing to fly: {why}" and not s.outputs_enabled
+    assert s.update(0.62, link_up=True, state_age_s=0.001, inhibited=why) is None
+    t = s.update(0.63, link_up=False, state_age_s=None, inhibited=why)  # link loss still counts
+    assert t is not None and t.new is Mode.WAIT_LINK
