@@ -1,17 +1,23 @@
-"""``ihmpc bench mpc``: the controller in a nominal linear simulation of the Flying Platform.
+"""``ihmpc bench mpc``: the controller in a nominal linear simulation of a vehicle.
 
+The vehicle is the one a configuration file describes (``[vehicle] kind``, :mod:`configs.vehicle`:
+the Flying Platform by default, or any multirotor); the scenarios are the same for every vehicle.
 Three scenarios: as the paper's Section V-C, ``hover`` (small noisy deviations about hover) and
 ``setpoint_shift`` (a 1 m horizontal set-point shift held for 0.3 s, then back, as in Fig. 4);
-and ``goto`` (issue 9): steps from hover to each corner of the daemon's accepted set-point box,
-then a quick succession of set-points, which only the reference governor makes feasible.
+and ``goto`` (issue 9): steps from hover to each corner of the daemon's accepted set-point box
+(the file's ``[reference]`` box about its set-point), then a quick succession of set-points,
+which only the reference governor makes feasible.
 The plant is the controller's own linear model discretised exactly with the input held over
 each tick (zero-order hold), so the figures measure the solver, not model mismatch.
 """
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,7 +28,7 @@ from mpc.models.flying_platform import FlyingPlatform
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["ScenarioResult", "qp_backend_times", "run_mpc_bench"]
+__all__ = ["ScenarioResult", "bench_vehicle", "qp_backend_times", "run_mpc_bench"]
 
 
 @dataclass(frozen=True)
@@ -179,9 +185,54 @@ def _warm_up(controller: Controller) -> None:
     controller.reset()
 
 
+def bench_vehicle(
+    vehicle: str | os.PathLike[str] | None,
+) -> tuple[Any, tuple[FloatArray, FloatArray]]:
+    """The model and the ``goto`` box of a vehicle file.
+
+    Parameters
+    ----------
+    vehicle
+        A configuration file (its ``[vehicle]``, :func:`configs.vehicle.load_model`, and its
+        ``[reference]`` set-point box); ``None``: the default ``FlyingPlatform()`` and
+        :data:`BOX_MIN_M`, :data:`BOX_MAX_M` (the shipped file's box).
+
+    Returns
+    -------
+    model
+        A ``FlyingPlatform`` or ``Multirotor``.
+    box
+        ``(lower (3,), upper (3,))``: the accepted set-points as deviations from the hover
+        set-point, m, NED.
+
+    Raises
+    ------
+    configs.schema.ConfigError
+        The file's ``[vehicle]`` or ``[reference]`` is invalid (``file: table.key: what``).
+    """
+    if vehicle is None:
+        return FlyingPlatform(), (BOX_MIN_M.copy(), BOX_MAX_M.copy())
+    from configs import files, schema
+    from configs.vehicle import build_model, parse_vehicle_params
+    from daemon.config import ReferenceConfig
+
+    where = os.fspath(vehicle)
+    document = files.read_toml(where)
+    model = build_model(parse_vehicle_params(document, source=where))
+    raw = document.get("reference", {})
+    if not isinstance(raw, Mapping):
+        raise schema.ConfigError(f"{where}: reference: expected a table, got {raw!r}")
+    reference = schema.from_table(ReferenceConfig, raw, source=where, table_name="reference")
+    centre = np.asarray(reference.position_ned_m, dtype=np.float64)
+    lower = np.asarray(reference.box_min_ned_m, dtype=np.float64) - centre
+    upper = np.asarray(reference.box_max_ned_m, dtype=np.float64) - centre
+    return model, (lower, upper)
+
+
 def run_mpc_bench(
     *,
     config: ControllerConfig | None = None,
+    vehicle: str | os.PathLike[str] | None = None,
     hover_ticks: int = 2000,
     shift_ticks: int = 300,
     repeats: int = 5,
@@ -190,10 +241,13 @@ def run_mpc_bench(
 ) -> tuple[str, dict[str, ScenarioResult]]:
     """Run the three scenarios; returns the backend name and the results by scenario.
 
-    ``setpoint_shift`` is flown ``repeats`` times (a fresh controller each time) and the ticks
-    pooled, so that its p99 rests on enough constrained ticks.
+    ``vehicle`` is the configuration file whose ``[vehicle]`` is flown and whose ``[reference]``
+    box ``goto`` visits (:func:`bench_vehicle`); ``None``: the default Flying Platform.
+    ``config`` is the ``[controller]`` (default: Table I's). ``setpoint_shift`` is flown
+    ``repeats`` times (a fresh controller each time) and the ticks pooled, so that its p99
+    rests on enough constrained ticks.
     """
-    model = FlyingPlatform()
+    model, box = bench_vehicle(vehicle)
     cfg = config or ControllerConfig()
     # Per-tick process noise of the hover scenario: millimetres, milliradians (motion capture
     # grade); enough to keep the constraints inactive, as hover in the paper.
@@ -201,13 +255,14 @@ def run_mpc_bench(
     hover_ctrl = Controller.for_model(model, cfg)
     _warm_up(hover_ctrl)
     hover = _fly(hover_ctrl, "hover", hover_ticks, [], noise, seed)
-    shifted = np.zeros(12)
+    n = model.n_states
+    shifted = np.zeros(n)
     shifted[0] = 1.0  # 1 m north
     pooled: list[ScenarioResult] = []
     for r in range(repeats):
         ctrl = Controller.for_model(model, cfg)
         _warm_up(ctrl)
-        events = [(50, shifted), (80, np.zeros(12))]  # shift at 0.5 s, back after 0.3 s
+        events = [(50, shifted), (80, np.zeros(n))]  # shift at 0.5 s, back after 0.3 s
         pooled.append(_fly(ctrl, "setpoint_shift", shift_ticks, events, noise * 0.1, seed + r))
     statuses: dict[str, int] = {}
     for p in pooled:
@@ -224,7 +279,7 @@ def run_mpc_bench(
     )
     # goto without process noise: its cost comparison is then the nominal Lyapunov test (the
     # plant holds u(0) over the tick where the plan has ũ(t): the only mismatch left).
-    goto = _goto(model, cfg, noise * 0.0, seed, goto_hold_ticks)
+    goto = _goto(model, cfg, noise * 0.0, seed, goto_hold_ticks, box)
     return cfg.backend, {"hover": hover, "setpoint_shift": shift, "goto": goto}
 
 
@@ -234,29 +289,40 @@ BOX_MIN_M = np.array([-5.0, -5.0, -3.5])
 BOX_MAX_M = np.array([5.0, 5.0, 1.5])
 
 
-def goto_events(hold_ticks: int, seed: int) -> list[tuple[int, FloatArray]]:
+def goto_events(
+    hold_ticks: int, seed: int, box: tuple[FloatArray, FloatArray] | None = None
+) -> list[tuple[int, FloatArray]]:
     """Set-point events of ``goto``: each of the box's 8 corners from hover (then back to
-    hover), each held ``hold_ticks``; then six random box points 0.5 s apart, held at the end."""
+    hover), each held ``hold_ticks``; then six random box points 0.5 s apart, held at the end.
+
+    ``box`` is ``(lower, upper)``, m, deviations from hover (default :data:`BOX_MIN_M`,
+    :data:`BOX_MAX_M`)."""
+    box_min, box_max = (BOX_MIN_M, BOX_MAX_M) if box is None else box
     rng = np.random.default_rng(seed)
     events: list[tuple[int, FloatArray]] = []
     k = 0
     for corner in range(8):
         r = np.zeros(12)
-        r[:3] = np.where([(corner >> i) & 1 for i in range(3)], BOX_MAX_M, BOX_MIN_M)
+        r[:3] = np.where([(corner >> i) & 1 for i in range(3)], box_max, box_min)
         events += [(k, r), (k + hold_ticks, np.zeros(12))]
         k += 2 * hold_ticks
     for _ in range(6):
         r = np.zeros(12)
-        r[:3] = rng.uniform(BOX_MIN_M, BOX_MAX_M)
+        r[:3] = rng.uniform(box_min, box_max)
         events.append((k, r))
         k += 50
     return events
 
 
 def _goto(
-    model: FlyingPlatform, cfg: ControllerConfig, noise: FloatArray, seed: int, hold_ticks: int
+    model: Any,
+    cfg: ControllerConfig,
+    noise: FloatArray,
+    seed: int,
+    hold_ticks: int,
+    box: tuple[FloatArray, FloatArray] | None = None,
 ) -> ScenarioResult:
-    events = goto_events(hold_ticks, seed)
+    events = goto_events(hold_ticks, seed, box)
     ticks = events[-1][0] + hold_ticks
     ctrl = Controller.for_model(model, cfg)
     ctrl.track_shifted_cost = True
@@ -264,17 +330,20 @@ def _goto(
     return _fly(ctrl, "goto", ticks, events, noise, seed)
 
 
-def qp_backend_times(repeats: int = 300) -> dict[str, dict[str, float]]:
-    """Median wall time, µs, of one condensed Flying Platform QP per backend.
+def qp_backend_times(
+    repeats: int = 300, vehicle: str | os.PathLike[str] | None = None
+) -> dict[str, dict[str, float]]:
+    """Median wall time, µs, of one condensed QP per backend.
 
-    Two QPs (9) on the Gauss–Radau instants (5 × 9 = 45 two-sided rows, 33 unknowns):
-    ``inactive`` from a small deviation (no constraint active) and ``active`` from a 1 m
-    position error (saturated flaps). The backends are called directly, so the figures are the
-    solver and its Python binding, not Algorithm 1.
+    Two QPs (9) on the Gauss–Radau instants (for the default Flying Platform, 5 × 9 = 45
+    two-sided rows, 33 unknowns): ``inactive`` from a small deviation (no constraint active)
+    and ``active`` from a 1 m position error (saturated inputs). The backends are called
+    directly, so the figures are the solver and its Python binding, not Algorithm 1.
+    ``vehicle``: a configuration file, as :func:`run_mpc_bench`'s.
     """
     from mpc.qp import make_backend
 
-    model = FlyingPlatform()
+    model, _ = bench_vehicle(vehicle)
     controller = Controller.for_model(model)
     problem = controller.problem
     times = problem.basis.initial_sampling_instants()
