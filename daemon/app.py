@@ -59,11 +59,11 @@ logger = logging.getLogger(__name__)
 def rotor_geometry(model: Any) -> list[RotorGeometry] | None:
     """A multirotor model's rotors in PX4's ``CA_ROTORi_*`` terms (None: not a multirotor).
 
-    Duck-typed on ``rotor_positions_frd_m`` (N, 3) and ``rotor_km`` (N,), so that the daemon
+    Duck-typed on ``rotor_positions_frd_m`` (N, 3) and ``moment_ratios_m`` (N,), so that the daemon
     depends on no vehicle class.
     """
     positions = getattr(model, "rotor_positions_frd_m", None)
-    km = getattr(model, "rotor_km", None)
+    km = getattr(model, "moment_ratios_m", None)
     if positions is None or km is None:
         return None
     return [

@@ -262,7 +262,9 @@ class ControlCore:
                     logger.exception("predicted_input raised")
             if u is not None:
                 u_applied, command = self.actuators.command(np.asarray(u, dtype=np.float64))
-                row["u"] = u_applied
+                u_row = row["u"]  # 9 wide: a multirotor's N ≤ 8 inputs first, then NaN
+                u_row[: u_applied.shape[0]] = u_applied
+                u_row[u_applied.shape[0] :] = math.nan
                 row["actuators"] = self.actuators.controls(command)
         if command is None:
             row["u"] = math.nan

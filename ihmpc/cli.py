@@ -130,6 +130,7 @@ def _bench(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, **overrides)
     backend, results = run_mpc_bench(
         config=config,
+        vehicle=args.config,
         hover_ticks=args.hover_ticks,
         repeats=args.repeats,
         goto_hold_ticks=args.goto_hold_ticks,
@@ -139,8 +140,9 @@ def _bench(args: argparse.Namespace) -> int:
         print(json.dumps(out))
         return 0
     print(
-        f"ihmpc bench mpc — backend {backend}, MAXITER {config.max_iterations}, "
-        f"margin {config.margin}, s = {config.basis_size}, λ = {config.decay_per_s} 1/s"
+        f"ihmpc bench mpc — {Path(args.config).name}, backend {backend}, MAXITER"
+        f" {config.max_iterations}, margin {config.margin}, s = {config.basis_size},"
+        f" λ = {config.decay_per_s} 1/s"
     )
     header = f"{'scenario':<16}{'ticks':>7}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"
     header += f"{'iter mean':>11}{'iter max':>10}{'certified':>11}"
@@ -169,8 +171,8 @@ def _bench(args: argparse.Namespace) -> int:
     print(
         "goto: time to 5 cm, s: " + " ".join("-" if t is None else f"{t:.2f}" for t in goto.reach_s)
     )
-    qp = qp_backend_times()
-    print("one condensed QP (9), 45 rows x 33 unknowns, median µs:")
+    qp = qp_backend_times(vehicle=args.config)
+    print("one condensed QP (9), median µs:")
     for backend_name, cases in qp.items():
         print(f"  {backend_name:<6} " + ", ".join(f"{c} {v:.1f}" for c, v in cases.items()))
     return 0

@@ -133,19 +133,21 @@ class SetpointReach:
 
 @dataclass(frozen=True)
 class Bounds:
-    """Limits of the realized inputs.
+    """Limits of the realized inputs, and the vehicle's truth.csv names for them.
 
     Attributes
     ----------
-    thrust_lower_n, thrust_upper_n : ndarray (9,)
-        Absolute bounds of the thrust vectors ``(T_11 … T_33)``, N: the controller's limits
-        (21)–(23), ``FlyingPlatform.input_constraints()`` (deviation bounds) plus the trim.
-    actuator_lower, actuator_upper : ndarray (9,)
-        Physical actuator limits: fan thrust 0 … ``max_fan_thrust_n`` N (3), flaps
-        ±``flap_limit_rad`` rad (6), in truth.csv's order.
+    thrust_lower_n, thrust_upper_n : ndarray (n_u,)
+        Absolute bounds of the model's input (the Flying Platform's 9 thrust vectors
+        ``(T_11 … T_33)``, a multirotor's rotor thrusts), N: the controller's input bounds
+        (``input_constraints()``, deviation bounds) plus the trim.
+    actuator_lower, actuator_upper : ndarray (A,)
+        Physical actuator limits in truth.csv's order (motors, then servos).
     actuators_to_thrust : callable, optional
-        ``(fan_thrust_n (…, 3), flap_rad (…, 3, 2)) -> u (…, 9)``: the vehicle's one-to-one map,
-        to turn the actuator commands the SITL received back into thrust vectors.
+        ``commands (K, A) -> u (K, n_u)``: the vehicle's map from actuators to its input, to
+        turn the actuator commands the SITL received back into the model's input.
+    input_names, actuator_names, command_names : tuple of str
+        truth.csv's columns of the input, the actuators and their commands.
     """
 
     thrust_lower_n: FloatArray
@@ -153,26 +155,45 @@ class Bounds:
     actuator_lower: FloatArray
     actuator_upper: FloatArray
     actuators_to_thrust: Any = None
+    input_names: tuple[str, ...] = _THRUST
+    actuator_names: tuple[str, ...] = _ACTUATORS
+    command_names: tuple[str, ...] = _COMMANDS
 
     @classmethod
     def from_config(cls, config: str | Path | None = None) -> Bounds:
         """From a vehicle TOML (default: the project's)."""
-        from configs.vehicle import load_vehicle_params
-        from mpc.models.flying_platform import FlyingPlatform
+        from configs.vehicle import build_model, load_vehicle_params
+        from sitl.config import ActuatorConfig, SitlConfig
+        from sitl.vehicle import sim_vehicle
 
-        model = FlyingPlatform(load_vehicle_params(config))
+        model = build_model(load_vehicle_params(config))
         C, lower, upper = model.input_constraints()
-        n = model.n_states
-        if not np.array_equal(C[:, n:], np.eye(C.shape[0])) or np.any(C[:, :n]):
-            raise ValueError("input_constraints() is not a box on the inputs")
+        n, m = model.n_states, model.n_inputs
+        # The box on the inputs: the rows that hold no state (a multirotor adds tilt rows).
+        box = ~np.any(C[:, :n], axis=1)
+        if not np.array_equal(C[box][:, n:], np.eye(m)):
+            raise ValueError("input_constraints() has no box on the inputs")
         trim = model.trim_input()
-        p = model.params
+        try:
+            from configs.files import sitl_config_path
+
+            actuators = SitlConfig.from_toml(sitl_config_path()).actuators
+        except (OSError, ValueError):
+            actuators = ActuatorConfig()
+        vehicle = sim_vehicle(model, actuators)
+
+        def to_input(commands: FloatArray) -> FloatArray:
+            return np.array([vehicle.to_input(row) for row in commands]).reshape(-1, m)
+
         return cls(
-            trim + lower,
-            trim + upper,
-            np.concatenate([np.zeros(3), np.full(6, -p.flap_limit_rad)]),
-            np.concatenate([np.full(3, p.max_fan_thrust_n), np.full(6, p.flap_limit_rad)]),
-            model.actuators_to_thrust,
+            trim + lower[box],
+            trim + upper[box],
+            vehicle.lower,
+            vehicle.upper,
+            to_input,
+            vehicle.input_names,
+            vehicle.names,
+            tuple(n.replace("_n", "_cmd_n").replace("_rad", "_cmd_rad") for n in vehicle.names),
         )
 
 
@@ -309,14 +330,12 @@ def _truth_figures(
         recovery = 0.0
     else:
         recovery = float(t[above[-1] + 1] - last)
-    thrust = truth.stack(_THRUST)[flown]
-    acts = truth.stack(_ACTUATORS)[flown]
-    # The input the vehicle was commanded, as the SITL received it, in thrust vectors.
-    commands = truth.stack(_COMMANDS)[flown]
+    thrust = truth.stack(bounds.input_names)[flown]
+    acts = truth.stack(bounds.actuator_names)[flown]
+    # The input the vehicle was commanded, as the SITL received it, in the model's input.
+    commands = truth.stack(bounds.command_names)[flown]
     if bounds.actuators_to_thrust is not None and len(commands):
-        commanded = np.asarray(
-            bounds.actuators_to_thrust(commands[:, :3], commands[:, 3:].reshape(-1, 3, 2))
-        ).reshape(-1, 9)
+        commanded = np.asarray(bounds.actuators_to_thrust(commands))
         input_violation = _violation(commanded, bounds.thrust_lower_n, bounds.thrust_upper_n)
     else:
         input_violation = math.nan
@@ -424,7 +443,8 @@ def summarize(flight: FlightLog, *, bounds: Bounds | None = None) -> Summary:
         jitter = Percentiles.of(r["lateness_s"], 1e3)
         compute = Percentiles.of(np.where(r["sent"] == 1, r["compute_s"], np.nan), 1e3)
         sent = r["sent"] == 1
-        commanded = _violation(r["u"][sent], bounds.thrust_lower_n, bounds.thrust_upper_n)
+        n_u = len(bounds.thrust_lower_n)  # a multirotor's inputs fill the first of u's 9
+        commanded = _violation(r["u"][sent][:, :n_u], bounds.thrust_lower_n, bounds.thrust_upper_n)
         from daemon.ticklog import STATUS_CODES
 
         known = header.get("status_names") or {v: k for k, v in STATUS_CODES.items()}

@@ -109,15 +109,14 @@ def _from_tick_log(path: Path) -> RecordedTicks:
 
 
 def _from_tlog(path: Path, config: Path) -> RecordedTicks:
-    from configs.vehicle import load_vehicle_params
+    from configs.vehicle import build_model, load_vehicle_params
     from daemon.config import load_config
     from daemon.state import StateEstimator, state_vector
-    from mpc.models.actuator_controls import decode_controls
-    from mpc.models.flying_platform import FlyingPlatform
+    from sitl.config import ActuatorConfig
+    from sitl.vehicle import sim_vehicle
 
     cfg = load_config(config)
-    model = FlyingPlatform(load_vehicle_params(config))
-    p = model.params
+    vehicle = sim_vehicle(build_model(load_vehicle_params(config)), ActuatorConfig())
     autopilot = (cfg.mavlink.autopilot_system_id, cfg.mavlink.autopilot_component_id)
     ours = (cfg.mavlink.autopilot_system_id, cfg.mavlink.component_id)
     # The daemon's estimator mode: lockstep takes repeated states (daemon.state), so a lockstep
@@ -153,11 +152,8 @@ def _from_tlog(path: Path, config: Path) -> RecordedTicks:
                     heartbeat_unix_s,
                 )  # fmt: skip
             elif m.group_mlx == 1 and group0 is not None:
-                fan, flap = decode_controls(
-                    group0[2], controls, max_thrust_n=p.max_fan_thrust_n,
-                    max_flap_rad=p.flap_limit_rad,
-                )  # fmt: skip
-                u = model.actuators_to_thrust(fan, flap)
+                motors, servos = vehicle.layout.decode(group0[2], controls)
+                u = vehicle.to_input(np.concatenate([motors, servos]))
                 raw.append((group0[0], group0[1], group0[3], pending, group0[4], u))
                 pending = []
                 group0 = None

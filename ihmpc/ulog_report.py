@@ -14,8 +14,9 @@ made) into a :class:`UlogReport`:
   gap's (``state gap 161 ms`` / ``log silent`` / ``logger dropout``), one at most 1 s after an
   estimator reset is the reset's; others are the controller's own (``daemon: <reason>``);
 * the set-points (sent, accepted, refused) and the inputs the daemon would have commanded
-  (thrust vectors after the final clamp: min, mean, max per component over the ticks that
-  sent one) with a SHA-256 of them, so two replays of one log can be compared at a glance.
+  (after the final clamp: the Flying Platform's thrust vectors, a multirotor's rotor thrusts;
+  min, mean, max per component over the ticks that sent one) with a SHA-256 of them, so two
+  replays of one log can be compared at a glance.
 
 The log's clock: in lockstep the daemon's clock is the replay's (``daemon.scheduler.SimClock``)
 and its first tick is the first state's, so a tick at ``t_s`` is at log time
@@ -250,13 +251,18 @@ def report(folder: Path) -> UlogReport:
     certified = records["certified"] == 1
     sent = records["sent"] == 1
     u = np.ascontiguousarray(records["u"][sent], dtype="<f8")
+    # The Flying Platform's 9 thrust vector components, or a multirotor's N rotor thrusts
+    # (the tick log's other columns NaN).
+    n_u = int(np.isfinite(u).all(axis=0).sum()) if len(u) else 9
+    u = u[:, :n_u]
+    names = _INPUT_NAMES if n_u == 9 else tuple(f"T{i + 1}_n" for i in range(n_u))
     inputs = {
         name: {
             "min": float(u[:, i].min()) if len(u) else None,
             "mean": float(u[:, i].mean()) if len(u) else None,
             "max": float(u[:, i].max()) if len(u) else None,
         }
-        for i, name in enumerate(_INPUT_NAMES)
+        for i, name in enumerate(names)
     }
     transitions = []
     for e in events:

@@ -24,15 +24,15 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np
 
 from configs import files
-from configs.vehicle import load_vehicle_params
-from mpc.models.flying_platform import FlyingPlatform
+from configs.vehicle import build_model, load_vehicle_params
 from sitl.clock import LockstepRunner, RealTimeRunner
 from sitl.codec import read_signing_key
 from sitl.config import SitlConfig
 from sitl.link import LinkStats, PtyLink
 from sitl.scenario_file import resolve_scenario, scenario_choices
 from sitl.sim import Simulation, StartCondition
-from sitl.truthlog import TruthLog
+from sitl.truthlog import TruthLog, truth_columns
+from sitl.vehicle import sim_vehicle
 
 logger = logging.getLogger("sitl")
 
@@ -158,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         return _replay_main(args)
     try:
         cfg = _configure(args)
-        model = FlyingPlatform(load_vehicle_params(args.config))
+        model = build_model(load_vehicle_params(args.config))
+        vehicle = sim_vehicle(model, cfg.actuators)
         scenario = resolve_scenario(args.scenario)
         if args.duration is not None:
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
@@ -172,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     stop = _StopFlag()
 
     try:
-        log = TruthLog(args.log_dir) if args.log_dir is not None else None
+        columns = truth_columns(
+            vehicle.input_names, vehicle.names, vehicle.layout.n_motors, vehicle.layout.n_servos
+        )
+        log = TruthLog(args.log_dir, columns) if args.log_dir is not None else None
     except OSError as exc:
         print(f"ihmpc-sitl: --log-dir {files.os_error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
@@ -181,10 +185,13 @@ def main(argv: list[str] | None = None) -> int:
         # Imported only for a CAN link: the dronecan package costs ~0.2 s to load.
         from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 
+        if vehicle.kind != "flying_platform":
+            print("ihmpc-sitl: --can-link: not yet for a multirotor", file=sys.stderr)
+            return EXIT_USAGE
         can_bus = CanBusEmulator(
             CanSitlConfig(),
-            max_thrust_n=model.params.max_fan_thrust_n,
-            max_flap_rad=model.params.flap_limit_rad,
+            max_thrust_n=float(vehicle.layout.motor_max_thrust_n[0]),
+            max_flap_rad=float(vehicle.layout.servo_limit_rad[0]),
         )
     sim = Simulation(
         model=model,

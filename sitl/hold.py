@@ -17,12 +17,12 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from mpc.models.flying_platform import FlyingPlatform
 from sitl.geometry import wrap_angle_rad
 
 logger = logging.getLogger(__name__)
@@ -53,13 +53,13 @@ class HoldController:
 
     Parameters
     ----------
-    model : FlyingPlatform
+    model : FlyingPlatform or Multirotor
         The vehicle model (A, B, Q from it).
     input_weight : float
         R = ``input_weight`` · model R (the paper's input cost, scaled), 1/N².
     """
 
-    def __init__(self, model: FlyingPlatform, *, input_weight: float = 10.0) -> None:
+    def __init__(self, model: Any, *, input_weight: float = 10.0) -> None:
         self.model = model
         A, B = model.linearize()
         Q, R = model.cost_matrices()
@@ -111,7 +111,8 @@ class HoldController:
         error[6:8] = state[6:8] - feedforward[0:2]
         error[8] = wrap_angle_rad(yaw - yaw_rad)
         error[9:12] = state[9:12]
-        return self._u_trim + feedforward[2:] - self.gain @ error
+        u: FloatArray = self._u_trim + feedforward[2:] - self.gain @ error
+        return u
 
     def actuators(
         self,
@@ -121,11 +122,16 @@ class HoldController:
         yaw_rad: float,
         acceleration_ned_m_s2: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """(fan_thrust_n (3,), flap_rad (3, 2)) commands; the plant saturates them."""
+        """``(motors, servos)`` commands: the Flying Platform's ``(fan_thrust_n (3,), flap_rad
+        (3, 2))``, a multirotor's ``(rotor thrusts (N,), none)``; the plant saturates them."""
         u = self.thrust_vectors(
             state, position_ned_m, velocity_ned_m_s, yaw_rad, acceleration_ned_m_s2
         )
-        return self.model.thrust_to_actuators(u)
+        to_actuators = getattr(self.model, "thrust_to_actuators", None)
+        if to_actuators is None:  # a multirotor: its inputs are its rotors' thrusts
+            return u, np.zeros(0)
+        fan, flap = to_actuators(u)
+        return fan, flap
 
 
 EARTH_RADIUS_M = 6_371_000.0

@@ -134,6 +134,18 @@ class ParamSpec:
     """PX4's unit (``s``, ``m/s``, ``deg``, ``norm`` …); empty for none."""
 
 
+def geometry_specs(geometry: dict[str, int | float]) -> list[ParamSpec]:
+    """Table entries for a multirotor's ``CA_ROTOR*`` parameters (values as defaults)."""
+    out = []
+    for name, value in geometry.items():
+        if name == "CA_ROTOR_COUNT":
+            out.append(ParamSpec(name, ParamType.INT32, int(value), "Total number of rotors"))
+        else:
+            unit = "m" if name[-2:] in ("PX", "PY", "PZ") else ""
+            out.append(ParamSpec(name, ParamType.REAL32, float(value), "Rotor geometry", unit))
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class ParamChange:
     """A value a PARAM_SET changed (:meth:`ParamServer.take_changes`)."""
@@ -572,9 +584,16 @@ class ParamServer:
         burst: int = BURST,
         burst_interval_s: float = BURST_INTERVAL_S,
         frame_bytes: int = PARAM_VALUE_FRAME_BYTES,
+        geometry: dict[str, int | float] | None = None,
     ) -> ParamServer:
         """A server whose parameters say what the emulation does (:data:`PX4_CONFIG_FIELDS`;
-        ``link.baud`` → ``SER_TEL2_BAUD``); everything else keeps the table's defaults."""
+        ``link.baud`` → ``SER_TEL2_BAUD``); everything else keeps the table's defaults.
+
+        ``geometry``: a multirotor's ``CA_ROTOR_COUNT`` and ``CA_ROTORi_*`` (the model's
+        ``px4_geometry_params()``), added as PX4 ≥ 1.14 declares them (the count INT32, the
+        rest REAL32), so that a companion can check them against its own configuration."""
+        if geometry:
+            specs = (*specs, *geometry_specs(geometry))
         overrides: dict[str, int | float] = {
             param: float(getattr(px4, field)) for field, param in PX4_CONFIG_FIELDS.items()
         }
@@ -584,7 +603,7 @@ class ParamServer:
             specs,
             system_id=system_id,
             component_id=component_id,
-            overrides=overrides,
+            overrides={**overrides, **(geometry or {})},
             burst=burst,
             burst_interval_s=burst_interval_s,
             frame_bytes=frame_bytes,

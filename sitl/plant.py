@@ -17,19 +17,19 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc.models.flying_platform import FlyingPlatform
 from sitl.config import ActuatorConfig
 from sitl.geometry import rotation_ned_from_frd
+from sitl.vehicle import sim_vehicle
 
 logger = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 N_STATES = 12
-N_ACTUATORS = 9  # 3 fans, then 6 flaps (fan1 a, fan1 b, fan2 a, ...)
 
 
 @dataclass(frozen=True)
@@ -61,32 +61,21 @@ class Plant:
 
     def __init__(
         self,
-        model: FlyingPlatform,
+        model: Any,
         actuators: ActuatorConfig,
         *,
         ground_z_ned_m: float,
         state: FloatArray,
     ) -> None:
         self.model = model
-        p = model.params
-        self._lower = np.concatenate([np.zeros(3), np.full(6, -p.flap_limit_rad)])
-        self._upper = np.concatenate([np.full(3, p.max_fan_thrust_n), np.full(6, p.flap_limit_rad)])
-        self._inv_tau = np.concatenate(
-            [
-                np.full(3, 1.0 / actuators.fan_time_constant_s),
-                np.full(6, 1.0 / actuators.flap_time_constant_s),
-            ]
-        )
-        self._rate = np.concatenate(
-            [
-                np.full(3, actuators.fan_rate_limit_n_s),
-                np.full(6, actuators.flap_rate_limit_rad_s),
-            ]
-        )
+        self.vehicle = sim_vehicle(model, actuators)
+        v = self.vehicle
+        self._lower, self._upper, self._rate = v.lower, v.upper, v.rate
+        self._inv_tau_up, self._inv_tau_down = v.inv_tau_up, v.inv_tau_down
+        self._asymmetric = bool(np.any(v.inv_tau_up != v.inv_tau_down))
         self.ground_z_ned_m = ground_z_ned_m
         self.state = np.asarray(state, dtype=np.float64).copy()
-        fan, flap = model.thrust_to_actuators(model.trim_input())
-        self.actuators = self._saturate(np.concatenate([fan, flap.reshape(-1)]))
+        self.actuators = self._saturate(v.from_input(model.trim_input()))
         self.commands = self.actuators.copy()
         self._thrust_u = self.thrust_vectors(self.actuators)
         self.on_ground = False
@@ -95,17 +84,17 @@ class Plant:
     def _saturate(self, actuators: FloatArray) -> FloatArray:
         return np.clip(actuators, self._lower, self._upper)
 
-    @staticmethod
-    def split(actuators: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Actuator 9-vector → (fan_thrust_n (3,), flap_rad (3, 2))."""
-        return actuators[:3], actuators[3:].reshape(3, 2)
+    @property
+    def n_actuators(self) -> int:
+        """Actuators: motors, then servos."""
+        return self.vehicle.n_actuators
 
     def thrust_vectors(self, actuators: FloatArray | None = None) -> FloatArray:
-        """Thrust vectors u (9,), N, body frame, produced by actuator positions (default: now)."""
+        """The model's input u (thrust vectors, or rotor thrusts), N, produced by actuator
+        positions (default: now)."""
         if actuators is None:
             return self._thrust_u.copy()
-        fan, flap = self.split(actuators)
-        return self.model.actuators_to_thrust(fan, flap)
+        return self.vehicle.to_input(actuators)
 
     def set_actuators(self, actuators: FloatArray) -> None:
         """Put the actuators (and their commands) at ``actuators`` at once (saturated)."""
@@ -113,9 +102,12 @@ class Plant:
         self.commands = self.actuators.copy()
         self._thrust_u = self.thrust_vectors(self.actuators)
 
-    def command(self, fan_thrust_n: FloatArray, flap_rad: FloatArray) -> None:
-        """Set actuator commands; saturated to the physical limits (NaN: 0)."""
-        cmd = np.concatenate([np.asarray(fan_thrust_n, float), np.asarray(flap_rad, float).ravel()])
+    def command(self, motors: FloatArray, servos: FloatArray) -> None:
+        """Set actuator commands: motor thrusts (M,), N, and servo angles (any shape, S in all),
+        rad; saturated to the physical limits (NaN: 0)."""
+        cmd = np.concatenate(
+            [np.ravel(np.asarray(motors, float)), np.ravel(np.asarray(servos, float))]
+        )
         cmd = np.where(np.isnan(cmd), 0.0, cmd)
         self.commands = np.minimum(np.maximum(cmd, self._lower), self._upper)
 
@@ -124,7 +116,12 @@ class Plant:
 
         Exact for the first-order lag; the rate limit caps the change at ``rate · dt_s``.
         """
-        lag = (self.commands - actuators) * -np.expm1(-dt_s * self._inv_tau)
+        inv_tau = (
+            np.where(self.commands >= actuators, self._inv_tau_up, self._inv_tau_down)
+            if self._asymmetric
+            else self._inv_tau_up
+        )
+        lag = (self.commands - actuators) * -np.expm1(-dt_s * inv_tau)
         step = np.minimum(np.maximum(lag, -self._rate * dt_s), self._rate * dt_s)
         out: FloatArray = np.minimum(np.maximum(actuators + step, self._lower), self._upper)
         return out
@@ -132,14 +129,15 @@ class Plant:
     def rigid_body_derivative(
         self, state: FloatArray, thrust_u: FloatArray, disturbance: Disturbance = NO_DISTURBANCE
     ) -> FloatArray:
-        """ẋ (12,) of the rigid body at ``state`` under thrust vectors ``thrust_u`` (9,), N."""
-        return self.model.dynamics(
+        """ẋ (12,) of the rigid body at ``state`` under the model's input ``thrust_u``, N."""
+        xdot: FloatArray = self.model.dynamics(
             state,
             thrust_u,
             wind_ned_m_s=disturbance.wind_ned_m_s,
             force_ned_n=disturbance.force_ned_n,
             torque_frd_nm=disturbance.torque_frd_nm,
         )
+        return xdot
 
     def specific_force_frd_m_s2(self, disturbance: Disturbance = NO_DISTURBANCE) -> FloatArray:
         """What an accelerometer at the centre of mass reads now, FRD, m/s²."""

@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mpc.models.actuator_controls import N_CONTROLS, decode_controls
+from mpc.models.actuator_controls import N_CONTROLS, ActuatorLayout
 from sitl.config import Px4Config
 from sitl.geometry import wrap_angle_rad
 from sitl.hold import GeoOrigin, Leg
@@ -202,7 +202,9 @@ class Px4Emulator:
     config : Px4Config
         PX4 parameters.
     max_thrust_n, max_flap_rad : float
-        Actuator scaling for :func:`decode_controls`.
+        The Flying Platform's actuator scaling, when no ``layout`` is given.
+    layout : ActuatorLayout, optional
+        The vehicle's pass-through outputs (motors in group 0, servos in group 1).
     armed : bool
         Armed at start.
     mode : FlightMode
@@ -235,6 +237,7 @@ class Px4Emulator:
         home_position_ned_m: FloatArray | None = None,
         landed: bool = False,
         params: ParamServer | None = None,
+        layout: ActuatorLayout | None = None,
     ) -> None:
         self.config = config
         # The parameter protocol (sitl/params.py); a ground station's PARAM_SET of a parameter
@@ -244,8 +247,12 @@ class Px4Emulator:
             if params is not None
             else ParamServer.from_px4_config(config, system_id=system_id, component_id=component_id)
         )
-        self._max_thrust_n = max_thrust_n
-        self._max_flap_rad = max_flap_rad
+        # The pass-through mixer's outputs (default: the Flying Platform's 3 fans and 6 flaps).
+        self.layout = (
+            layout
+            if layout is not None
+            else ActuatorLayout(np.full(3, max_thrust_n), np.full(6, max_flap_rad))
+        )
         self.armed = armed
         self.mode = mode
         self.failsafe = False
@@ -347,13 +354,12 @@ class Px4Emulator:
         return out
 
     def offboard_actuators(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Fan thrusts (3,), N, and flap angles (3, 2), rad, of the last offboard controls."""
+        """Motor thrusts (M,), N, and servo angles (S,), rad, of the last offboard controls
+        (the Flying Platform: fans 1–3, then flaps 1a, 1b, 2a, …)."""
         zero = np.zeros(N_CONTROLS)
-        return decode_controls(
+        return self.layout.decode(
             self.controls.get(0, np.array([-1.0] + [0.0] * (N_CONTROLS - 1))),
             self.controls.get(1, zero),
-            max_thrust_n=self._max_thrust_n,
-            max_flap_rad=self._max_flap_rad,
         )
 
     def setpoint(self, now_s: float) -> tuple[FloatArray, FloatArray, FloatArray, float]:

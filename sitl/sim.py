@@ -18,8 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mpc.models.actuator_controls import encode_controls
 from mpc.models.flying_platform import FlyingPlatform
+from mpc.models.multirotor import Multirotor
 from sitl.codec import MavlinkCodec
 from sitl.config import SitlConfig
 from sitl.hold import HoldController
@@ -49,6 +49,14 @@ SETPOINT_REPEAT_S = 1.0
 POSITION_TYPE_MASK = 0b0000_1001_1111_1000  # position + yaw; ignore velocity, accel, yaw rate
 
 
+#: HEARTBEAT.type of a multirotor by its rotor count (PX4's MAV_TYPE for its airframes).
+_MAV_TYPES = {
+    4: mavlink2.MAV_TYPE_QUADROTOR,
+    6: mavlink2.MAV_TYPE_HEXAROTOR,
+    8: mavlink2.MAV_TYPE_OCTOROTOR,
+}
+
+
 @dataclass(frozen=True)
 class StartCondition:
     """Where and how the vehicle starts."""
@@ -61,7 +69,7 @@ class Simulation:
 
     Parameters
     ----------
-    model : FlyingPlatform
+    model : FlyingPlatform or Multirotor
         Vehicle model.
     config : SitlConfig
         SITL parameters (link parameters already merged with the command line).
@@ -86,7 +94,7 @@ class Simulation:
     def __init__(
         self,
         *,
-        model: FlyingPlatform,
+        model: FlyingPlatform | Multirotor,
         config: SitlConfig,
         scenario: Scenario,
         seed: int,
@@ -107,7 +115,6 @@ class Simulation:
         self.dt_s = config.physics.dt_s
         self.step_index = 0
         sensor_seq, tx_seq, rx_seq = np.random.SeedSequence(seed).spawn(3)
-        p = model.params
         x0 = np.zeros(12)
         x0[0:3] = config.physics.start_position_ned_m
         if not start.airborne:
@@ -119,8 +126,8 @@ class Simulation:
         self.sensors = SensorModel(config.sensors, self.dt_s, np.random.default_rng(sensor_seq))
         self.px4 = Px4Emulator(
             config=config.px4,
-            max_thrust_n=p.max_fan_thrust_n,
-            max_flap_rad=p.flap_limit_rad,
+            max_thrust_n=1.0,
+            max_flap_rad=1.0,
             armed=start.airborne,
             mode=FlightMode.AUTO_LOITER,
             hold_position_ned_m=x0[0:3],
@@ -135,11 +142,24 @@ class Simulation:
                 component_id=PX4_COMPONENT_ID,
                 # A signed PARAM_VALUE carries 13 more bytes: the pacing counts them.
                 frame_bytes=PARAM_VALUE_FRAME_BYTES + (13 if signing_key is not None else 0),
+                geometry=(
+                    model.px4_geometry_params() if hasattr(model, "px4_geometry_params") else None
+                ),
             ),
+            layout=self.plant.vehicle.layout,
         )
-        self.battery = BatteryModel(hover_thrust_n=model.hover_thrust_n)
+        vehicle = self.plant.vehicle
+        self._mav_type = _MAV_TYPES.get(
+            vehicle.n_motors if vehicle.kind == "multirotor" else 0,
+            mavlink2.MAV_TYPE_TRICOPTER,
+        )
+        self.battery = BatteryModel(
+            hover_thrust_n=float(np.mean(vehicle.hover_motor_thrust_n)),
+            # An EDF of the Flying Platform draws 870 W at hover; an x500-class motor ~100 W.
+            hover_power_w=870.0 if vehicle.kind == "flying_platform" else 100.0,
+        )
         if not start.airborne:
-            self.plant.set_actuators(np.zeros(9))
+            self.plant.set_actuators(np.zeros(self.plant.n_actuators))
             self.plant.on_ground = True
         self.codec = MavlinkCodec(PX4_SYSTEM_ID, PX4_COMPONENT_ID, signing_key=signing_key)
         self.gcs_codec = MavlinkCodec(
@@ -261,7 +281,8 @@ class Simulation:
             self._was_force = force_now
         self._disturbance = disturbance
         self.plant.step(self.dt_s, disturbance)
-        self.battery.step(self.dt_s, self.plant.actuators[:3], self.px4.armed)
+        motors, _ = self.plant.vehicle.split(self.plant.actuators)
+        self.battery.step(self.dt_s, motors, self.px4.armed)
         self.step_index += 1
         t = self.time_s
         self.estimate = self.sensors.sample(t, self.plant.state)
@@ -280,7 +301,7 @@ class Simulation:
         if self.can is not None and self.can.engaged:
             self.plant.command(*self.can.actuator_commands(self.time_s))
         elif not px4.armed:
-            self.plant.command(np.zeros(3), np.zeros((3, 2)))
+            self.plant.command(np.zeros(self.plant.n_actuators), np.zeros(0))
         elif px4.mode is FlightMode.OFFBOARD:
             self.plant.command(*px4.offboard_actuators())
         else:
@@ -310,11 +331,7 @@ class Simulation:
             self._event(event.time_s, event.name, event.detail)
 
     def _context(self, now: float) -> TelemetryContext:
-        p = self.model.params
-        fan, flap = Plant.split(self.plant.commands)
-        g0, g1 = encode_controls(
-            fan, flap, max_thrust_n=p.max_fan_thrust_n, max_flap_rad=p.flap_limit_rad
-        )
+        g0, g1 = self.plant.vehicle.encode(self.plant.commands)
         cs, ls = self.codec.stats, self.link_stats
         return TelemetryContext(
             time_s=now,
@@ -331,6 +348,7 @@ class Simulation:
             home_yaw_rad=self.px4.home_yaw_rad,
             origin=self.px4.origin,
             battery=self.battery.state(),
+            mav_type=self._mav_type,
         )
 
     def _emit(self, now: float) -> None:
@@ -405,8 +423,9 @@ class Simulation:
         sp = self.scenario.setpoint_at(-math.inf if st is None else st)
         force = self._disturbance.force_ned_n
         force_ned = np.zeros(3) if force is None else force
-        raw0 = self.px4.controls.get(0, np.full(8, math.nan))[:3]
-        raw1 = self.px4.controls.get(1, np.full(8, math.nan))[:6]
+        layout = self.plant.vehicle.layout
+        raw0 = self.px4.controls.get(0, np.full(8, math.nan))[: layout.n_motors]
+        raw1 = self.px4.controls.get(1, np.full(8, math.nan))[: layout.n_servos]
         values: list[object] = [
             self.time_s,
             math.nan if st is None else st,

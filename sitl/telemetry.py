@@ -212,6 +212,7 @@ class TelemetryContext:
     home_yaw_rad: float
     origin: GeoOrigin
     battery: BatteryState
+    mav_type: int = mavlink2.MAV_TYPE_TRICOPTER  # HEARTBEAT.type: the Flying Platform's 3 fans
 
 
 def _covariance(diag: tuple[float, ...]) -> list[float]:
@@ -271,7 +272,7 @@ def build_message(
     vel = [float(v) for v in est.velocity_ned_m_s]
     if name == "HEARTBEAT":
         return mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_TRICOPTER,
+            ctx.mav_type,
             mavlink2.MAV_AUTOPILOT_PX4,
             heartbeat_base_mode(ctx.mode, ctx.armed),
             ctx.mode.custom_mode,

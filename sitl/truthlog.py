@@ -27,32 +27,41 @@ _ACTUATORS = ["fan1_n", "fan2_n", "fan3_n"] + [f"flap{i}{ab}_rad" for i in (1, 2
 _COMMANDS = [name.replace("_n", "_cmd_n").replace("_rad", "_cmd_rad") for name in _ACTUATORS]
 _RAW = [f"g0_{i}" for i in range(3)] + [f"g1_{i}" for i in range(6)]
 
-TRUTH_COLUMNS: tuple[str, ...] = tuple(
-    [
-        "t_s",
-        "scenario_t_s",
-        "mode",
-        "armed",
-        "failsafe",
-        "on_ground",
+
+def truth_columns(
+    input_names: Sequence[str], actuator_names: Sequence[str], n_motors: int, n_servos: int
+) -> tuple[str, ...]:
+    """The columns of a vehicle's truth.csv: the model's input, the actuators, their commands
+    (``…_cmd_n``, ``…_cmd_rad``) and the raw offboard controls (``g0_i`` motors, ``g1_i``
+    servos); the Flying Platform's are :data:`TRUTH_COLUMNS`."""
+    commands = [n.replace("_n", "_cmd_n").replace("_rad", "_cmd_rad") for n in actuator_names]
+    raw = [f"g0_{i}" for i in range(n_motors)] + [f"g1_{i}" for i in range(n_servos)]
+    return (
+        *_HEAD,
         *_STATE,
-        *_THRUST,
-        *_ACTUATORS,
-        *_COMMANDS,
-        *_RAW,
-        "sp_x_ned_m",
-        "sp_y_ned_m",
-        "sp_z_ned_m",
-        "sp_yaw_rad",
-        "force_x_ned_n",
-        "force_y_ned_n",
-        "force_z_ned_n",
-        "dropout",
-        "setpoints_rx",
-        "tx_dropped_frames",
-    ]
+        *input_names,
+        *actuator_names,
+        *commands,
+        *raw,
+        *_TAIL,
+    )
+
+
+_HEAD = ("t_s", "scenario_t_s", "mode", "armed", "failsafe", "on_ground")
+_TAIL = (
+    "sp_x_ned_m",
+    "sp_y_ned_m",
+    "sp_z_ned_m",
+    "sp_yaw_rad",
+    "force_x_ned_n",
+    "force_y_ned_n",
+    "force_z_ned_n",
+    "dropout",
+    "setpoints_rx",
+    "tx_dropped_frames",
 )
-"""Columns of truth.csv, in order."""
+TRUTH_COLUMNS: tuple[str, ...] = truth_columns(_THRUST, _ACTUATORS, 3, 6)
+"""Columns of the Flying Platform's truth.csv, in order."""
 
 EVENT_COLUMNS = ("t_s", "scenario_t_s", "event", "detail")
 
@@ -67,21 +76,25 @@ def _fmt(value: object) -> str:
 
 @dataclass
 class TruthLog:
-    """Open truth.csv and events.csv in ``log_dir`` (created if needed)."""
+    """Open truth.csv and events.csv in ``log_dir`` (created if needed).
+
+    ``columns``: truth.csv's header (:func:`truth_columns`; default the Flying Platform's).
+    """
 
     log_dir: Path
+    columns: tuple[str, ...] = TRUTH_COLUMNS
 
     def __post_init__(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._truth: TextIO = open(self.log_dir / "truth.csv", "w", buffering=1)  # noqa: SIM115
         self._events: TextIO = open(self.log_dir / "events.csv", "w", buffering=1)  # noqa: SIM115
-        self._truth.write(",".join(TRUTH_COLUMNS) + "\n")
+        self._truth.write(",".join(self.columns) + "\n")
         self._events.write(",".join(EVENT_COLUMNS) + "\n")
 
     def row(self, values: Sequence[object]) -> None:
-        """Write one truth row (``len(TRUTH_COLUMNS)`` values)."""
-        if len(values) != len(TRUTH_COLUMNS):
-            raise ValueError(f"expected {len(TRUTH_COLUMNS)} values, got {len(values)}")
+        """Write one truth row (``len(columns)`` values)."""
+        if len(values) != len(self.columns):
+            raise ValueError(f"expected {len(self.columns)} values, got {len(values)}")
         self._truth.write(",".join(_fmt(v) for v in values) + "\n")
 
     def event(self, time_s: float, scenario_time_s: float, name: str, detail: str = "") -> None:

@@ -44,6 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "N_CONTROLS",
     "N_FANS",
+    "ActuatorLayout",
     "decode_controls",
     "encode_controls",
 ]
@@ -149,3 +150,82 @@ def decode_controls(
     fan_thrust_n = 0.5 * (fan_ctrl + 1.0) * max_thrust_n
     flap_rad = (flap_ctrl * max_flap_rad).reshape(N_FANS, 2)
     return fan_thrust_n, flap_rad
+
+
+class ActuatorLayout:
+    """Any vehicle's actuators in the pass-through layout: motors in group 0, servos in group 1.
+
+    The Flying Platform's table above is one instance (3 motors of 40 N, 6 servos of 12°); a
+    multirotor's is its N ≤ 8 rotors in group 0 (PX4's motor order) and no servo. A motor's
+    control is linear in thrust, −1 ↔ 0 N, +1 ↔ its ``max_thrust_n``; a servo's in angle,
+    ±1 ↔ ±its limit. Non-finite values and out-of-range ones follow the rules of
+    :func:`encode_controls` and :func:`decode_controls` channel by channel (safe values: a motor
+    at 0 N, a servo at 0 rad); unused controls are 0.
+
+    Parameters
+    ----------
+    motor_max_thrust_n : sequence of float
+        Thrust at control +1 of each motor, N (at most 8, at least 1).
+    servo_limit_rad : sequence of float
+        Angle at control ±1 of each servo, rad (at most 8).
+    """
+
+    __slots__ = ("_g0", "_g1", "motor_max_thrust_n", "n_motors", "n_servos", "servo_limit_rad")
+
+    def __init__(self, motor_max_thrust_n: ArrayLike, servo_limit_rad: ArrayLike = ()) -> None:
+        motors = np.asarray(motor_max_thrust_n, dtype=np.float64).reshape(-1)
+        servos = np.asarray(servo_limit_rad, dtype=np.float64).reshape(-1)
+        if not 1 <= motors.size <= N_CONTROLS or servos.size > N_CONTROLS:
+            raise ValueError(
+                f"a pass-through layout has 1-8 motors and 0-8 servos, got {motors.size} and"
+                f" {servos.size}"
+            )
+        if not (np.isfinite(motors).all() and (motors > 0).all()):
+            raise ValueError(f"motor thrusts at +1 must be finite and > 0, got {motors}")
+        if not (np.isfinite(servos).all() and (servos > 0).all()):
+            raise ValueError(f"servo limits must be finite and > 0, got {servos}")
+        self.motor_max_thrust_n = motors
+        self.servo_limit_rad = servos
+        self.n_motors = int(motors.size)
+        self.n_servos = int(servos.size)
+        self._g0 = np.zeros(N_CONTROLS)
+        self._g1 = np.zeros(N_CONTROLS)
+
+    def encode(
+        self, motor_thrust_n: ArrayLike, servo_rad: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Motor thrusts (M,) N and servo angles (S,) rad → the controls of groups 0 and 1
+        (new arrays, shape (8,)); NaN to the safe value, everything clamped into [−1, 1]."""
+        motor = np.asarray(motor_thrust_n, dtype=np.float64).reshape(-1)
+        servo = np.asarray(servo_rad, dtype=np.float64).reshape(-1)
+        if motor.size != self.n_motors or servo.size != self.n_servos:
+            raise ValueError(
+                f"expected {self.n_motors} motors and {self.n_servos} servos, got {motor.size}"
+                f" and {servo.size}"
+            )
+        group0 = np.zeros(N_CONTROLS)
+        group1 = np.zeros(N_CONTROLS)
+        m = 2.0 * motor / self.motor_max_thrust_n - 1.0
+        group0[: self.n_motors] = np.clip(np.where(np.isnan(m), -1.0, m), -1.0, 1.0)
+        if self.n_servos:
+            v = servo / self.servo_limit_rad
+            group1[: self.n_servos] = np.clip(np.where(np.isnan(v), 0.0, v), -1.0, 1.0)
+        return group0, group1
+
+    def decode(
+        self, group0: ArrayLike, group1: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The controls of groups 0 and 1 → motor thrusts (M,) N within [0, max] and servo
+        angles (S,) rad within ±limit; a non-finite control gives the channel's safe value."""
+        g0 = np.asarray(group0, dtype=np.float64)
+        g1 = np.asarray(group1, dtype=np.float64)
+        if g0.shape != (N_CONTROLS,) or g1.shape != (N_CONTROLS,):
+            raise ValueError(f"groups must have shape (8,), got {g0.shape} and {g1.shape}")
+        m = g0[: self.n_motors]
+        m = np.clip(np.where(np.isfinite(m), m, -1.0), -1.0, 1.0)
+        v = g1[: self.n_servos]
+        v = np.clip(np.where(np.isfinite(v), v, 0.0), -1.0, 1.0)
+        return 0.5 * (m + 1.0) * self.motor_max_thrust_n, v * self.servo_limit_rad
+
+    def __repr__(self) -> str:
+        return f"ActuatorLayout({self.n_motors} motors, {self.n_servos} servos)"

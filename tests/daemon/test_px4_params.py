@@ -215,7 +215,7 @@ def test_a_model_with_rotors_gives_the_geometry_to_check_and_others_none() -> No
 
     model = SimpleNamespace(
         rotor_positions_frd_m=np.array([r.position_frd_m for r in X500]),
-        rotor_km=np.array([r.km for r in X500]),
+        moment_ratios_m=np.array([r.km for r in X500]),
     )
     assert rotor_geometry(model) == X500
     assert rotor_geometry(SimpleNamespace(n_inputs=9)) is None  # the Flying Platform: no rotors
