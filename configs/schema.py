@@ -218,6 +218,28 @@ def vector(
     return check
 
 
+def integer_list(
+    lo: int, hi: int, *, max_len: int, min_len: int = 0, distinct: bool = False
+) -> Check:
+    """A list of ``min_len`` … ``max_len`` integers, each in ``[lo, hi]`` (and all different
+    if ``distinct``), as a tuple."""
+
+    def check(v: Any) -> tuple[int, ...]:
+        if (
+            not isinstance(v, list | tuple)
+            or not min_len <= len(v) <= max_len
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+        ):
+            raise ValueError(f"expected a list of {min_len} to {max_len} integers, got {v!r}")
+        if not all(lo <= x <= hi for x in v):
+            raise ValueError(f"each must be in [{lo}, {hi}], got {v!r}")
+        if distinct and len(set(v)) != len(v):
+            raise ValueError(f"must be distinct, got {v!r}")
+        return tuple(int(x) for x in v)
+
+    return check
+
+
 def integers(n: int, lo: int, hi: int, *, distinct: bool = False) -> Check:
     """A list of ``n`` integers, each in ``[lo, hi]`` (and all different if ``distinct``), as
     a tuple."""

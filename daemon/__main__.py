@@ -179,6 +179,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = configure(args)
         controller = load_controller(cfg)
+        if cfg.output.backend == "can":  # the [can] tables against the vehicle's actuators
+            from daemon.actuators import ActuatorMap
+            from daemon.can.backend import check_can_layout
+
+            check_can_layout(
+                cfg.can, ActuatorMap.for_model(controller.model).layout, source=str(cfg.path)
+            )
     except DaemonError as exc:
         print(f"ihmpcd: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -31,7 +31,7 @@ from configs.schema import (
     from_table,
     from_tables,
     integer,
-    integers,
+    integer_list,
     number,
     string,
     vector,
@@ -263,12 +263,14 @@ class CanConfig:
     priority: int = field(8, integer(0, 31), "command transfer priority (0 highest)")
     node_status_priority: int = field(24, integer(0, 31), "NodeStatus priority")
     esc_indices: tuple[int, ...] = field(
-        (0, 1, 2), integers(3, 0, 19, distinct=True), "RawCommand index of fans 1-3"
+        (0, 1, 2),
+        integer_list(0, 19, min_len=1, max_len=8, distinct=True),
+        "RawCommand index of each motor, motor order (fans 1-3; a multirotor: 0..N-1)",
     )
     actuator_ids: tuple[int, ...] = field(
         (1, 2, 3, 4, 5, 6),
-        integers(6, 0, 255, distinct=True),
-        "actuator ids: fan 1 flap a, b, fan 2 a, b, ...",
+        integer_list(0, 255, max_len=8, distinct=True),
+        "actuator id of each servo (fan 1 flap a, b, fan 2 a, b, ...; a multirotor: [])",
     )
     status_timeout_s: float = field(0.5, number(0.05, 10.0), "no esc/actuator Status: silent, s")
     failsafe_command_s: float = field(0.5, number(0.0, 5.0), "FAILSAFE: descent command for, s")

@@ -1,14 +1,15 @@
 """Where actuator commands go: one protocol, two implementations.
 
-The control core (:mod:`daemon.core`) hands each tick's physical :class:`ActuatorCommand` (fan
-thrust N, flap angles rad) to an :class:`Output` and never asks which one it has:
+The control core (:mod:`daemon.core`) hands each tick's physical :class:`ActuatorCommand` (motor
+thrusts N, servo angles rad; any vehicle) to an :class:`Output` and never asks which one it has:
 
-* :class:`MavlinkOutput` — SET_ACTUATOR_CONTROL_TARGET groups 0 and 1 to the PX4. FAILSAFE and
-  stop send nothing: the PX4's own offboard-loss failsafe (COM_OF_LOSS_T) takes over, and an old
-  setpoint is never re-sent.
-* :class:`daemon.can.backend.CanBackend` — esc.RawCommand and actuator.ArrayCommand on the CAN
-  bus. With no autopilot on the path, FAILSAFE sends its own bounded descent-then-stop sequence
-  and stop sends zero thrust three times (docs/can.md).
+* :class:`MavlinkOutput` — SET_ACTUATOR_CONTROL_TARGET groups 0 (motors) and 1 (servos) to the
+  PX4. FAILSAFE and stop send nothing: the PX4's own offboard-loss failsafe (COM_OF_LOSS_T) takes
+  over, and an old setpoint is never re-sent.
+* :class:`daemon.can.backend.CanBackend` — esc.RawCommand (one element per motor) and, when the
+  vehicle has servos, actuator.ArrayCommand on the CAN bus. With no autopilot on the path,
+  FAILSAFE sends its own bounded descent-then-stop sequence and stop sends zero thrust three
+  times (docs/can.md).
 """
 
 from __future__ import annotations

@@ -200,11 +200,19 @@ def _toml_value(value: Any) -> str:
         return json.dumps(value)  # a JSON string is a valid TOML basic string
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):  # an inline table: a multirotor's [[vehicle.rotors]] entries
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
     raise TypeError(f"cannot write {type(value).__name__} to TOML")
 
 
+def _toml_key(key: str) -> str:
+    bare = key.replace("_", "").replace("-", "").isalnum() and key.isascii()
+    return key if bare else json.dumps(key)
+
+
 def write_toml(document: dict[str, Any], path: Path) -> Path:
-    """Write a document of tables (nested tables allowed) of scalars and arrays as TOML."""
+    """Write a document of tables (nested tables allowed) of scalars and arrays (of tables
+    too, written inline) as TOML."""
     lines: list[str] = []
 
     def table(prefix: str, body: dict[str, Any]) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,6 +76,8 @@ def plot_flight(log_dir: Path, output: Path, *, dpi: int = 110) -> Path:
 
     # 1. position error.
     truth = flight.truth
+    flown: Any = None
+    t: Any = None
     if truth is not None and len(truth):
         st = truth["scenario_t_s"]
         flown = np.isfinite(st) & ((truth.mode == "OFFBOARD") | (flight.output == "can"))
@@ -102,22 +105,8 @@ def plot_flight(log_dir: Path, output: Path, *, dpi: int = 110) -> Path:
     ax_err.legend(loc="upper right", fontsize=8, ncol=3)
 
     # 2–4. inputs.
-    names = ("T_i1, forward", "T_i2, right", "T_i3, up")
-    for j, ax in enumerate((ax_t1, ax_t2, ax_t3)):
-        for i in range(3):
-            col = _FAN_COLOURS[i]
-            k = 3 * i + j
-            if truth is not None and len(truth):
-                ax.plot(t, truth[f"T{i + 1}{_AXES[j]}_n"][flown], lw=1.2, color=col,
-                        label=f"fan {i + 1} realized")  # fmt: skip
-            if r is not None and tick_t is not None:
-                ax.plot(tick_t, r["u"][:, k], lw=0.6, color=col, alpha=0.6,
-                        label=f"fan {i + 1} commanded")  # fmt: skip
-        ax.axhline(bounds.thrust_lower_n[j], ls="--", lw=0.9, color="k")
-        ax.axhline(bounds.thrust_upper_n[j], ls="--", lw=0.9, color="k")
-        ax.set_ylabel("N")
-        ax.set_title(f"{names[j]} (bounds dashed)", fontsize=9)
-    ax_t1.legend(loc="upper right", fontsize=7, ncol=3)
+    draw = _fan_inputs if len(bounds.input_names) == 9 else _rotor_inputs
+    draw((ax_t1, ax_t2, ax_t3), truth, flown, r, tick_t, bounds, t)
 
     # 5. execution time and certificates.
     if r is not None and tick_t is not None:
@@ -151,3 +140,47 @@ def plot_flight(log_dir: Path, output: Path, *, dpi: int = 110) -> Path:
     fig.savefig(output, dpi=dpi)
     logger.info("plot written to %s", output)
     return output
+
+
+def _fan_inputs(
+    axes: Any, truth: Any, flown: Any, r: Any, tick_t: Any, bounds: Any, t: Any
+) -> None:
+    """The Flying Platform's 9 inputs, by axis: T_i1, T_i2, T_i3 of fans 1–3."""
+    names = ("T_i1, forward", "T_i2, right", "T_i3, up")
+    for j, ax in enumerate(axes):
+        for i in range(3):
+            col = _FAN_COLOURS[i]
+            k = 3 * i + j
+            if t is not None:
+                ax.plot(t, truth[f"T{i + 1}{_AXES[j]}_n"][flown], lw=1.2, color=col,
+                        label=f"fan {i + 1} realized")  # fmt: skip
+            if r is not None and tick_t is not None:
+                ax.plot(tick_t, r["u"][:, k], lw=0.6, color=col, alpha=0.6,
+                        label=f"fan {i + 1} commanded")  # fmt: skip
+        ax.axhline(bounds.thrust_lower_n[j], ls="--", lw=0.9, color="k")
+        ax.axhline(bounds.thrust_upper_n[j], ls="--", lw=0.9, color="k")
+        ax.set_ylabel("N")
+        ax.set_title(f"{names[j]} (bounds dashed)", fontsize=9)
+    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
+
+
+def _rotor_inputs(
+    axes: Any, truth: Any, flown: Any, r: Any, tick_t: Any, bounds: Any, t: Any
+) -> None:
+    """A multirotor's rotor thrusts: realized (truth) and commanded (tick log); third panel
+    unused."""
+    n = len(bounds.input_names)
+    colours = [f"C{i}" for i in range(n)]
+    for i in range(n):
+        if t is not None:
+            axes[0].plot(t, truth[bounds.input_names[i]][flown], lw=1.0, color=colours[i],
+                         label=f"rotor {i + 1}")  # fmt: skip
+        if r is not None and tick_t is not None:
+            axes[1].plot(tick_t, r["u"][:, i], lw=0.8, color=colours[i], label=f"rotor {i + 1}")
+    for ax, what in ((axes[0], "realized"), (axes[1], "commanded")):
+        ax.axhline(float(np.min(bounds.thrust_lower_n)), ls="--", lw=0.9, color="k")
+        ax.axhline(float(np.max(bounds.thrust_upper_n)), ls="--", lw=0.9, color="k")
+        ax.set_ylabel("N")
+        ax.set_title(f"rotor thrust, {what} (bounds dashed)", fontsize=9)
+        ax.legend(loc="upper right", fontsize=7, ncol=min(n, 6))
+    axes[2].set_visible(False)

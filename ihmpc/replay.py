@@ -161,11 +161,13 @@ class ReplayReport:
         return out
 
 
-def _output_ticks(ticks: RecordedTicks) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+def _output_ticks(
+    ticks: RecordedTicks, n_inputs: int = 9
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Records that carry a controller output and were sent (not a FAILSAFE sequence's
     command), and their candump row numbers."""
     row = np.cumsum(ticks.sent) - 1
-    out = np.flatnonzero(ticks.sent & np.isfinite(ticks.u).all(axis=1))
+    out = np.flatnonzero(ticks.sent & np.isfinite(ticks.u[:, :n_inputs]).all(axis=1))
     return out, row[out]
 
 
@@ -211,15 +213,13 @@ def _replay_inputs(
 
 
 class _Actuators:
-    """The daemon's actuator map plus the decoding back to thrust vectors."""
+    """The daemon's actuator map plus the decoding back to the model's input."""
 
     def __init__(self, model: Any) -> None:
         from daemon.actuators import ActuatorMap
-        from mpc.models.actuator_controls import decode_controls
 
         self._map = ActuatorMap.for_model(model)
         self._model = model
-        self._decode = decode_controls
 
     @property
     def map(self) -> Any:
@@ -230,12 +230,11 @@ class _Actuators:
         return np.array(self._map.controls(command))
 
     def decode(self, controls: FloatArray) -> FloatArray:
-        p = self._model.params
-        fan, flap = self._decode(
-            controls[:8], controls[8:], max_thrust_n=p.max_fan_thrust_n,
-            max_flap_rad=p.flap_limit_rad,
-        )  # fmt: skip
-        return np.asarray(self._model.actuators_to_thrust(fan, flap))
+        """16 controls → the model's input (9 wide: a multirotor's N first, then NaN)."""
+        u = np.asarray(self._map.to_input(self._map.decode(controls)), dtype=np.float64)
+        out = np.full(9, np.nan)
+        out[: u.shape[0]] = u
+        return out
 
 
 def replay(
@@ -287,10 +286,16 @@ def replay(
     t0 = time.perf_counter()
     produced, controls = _replay_inputs(ticks, core, actuators)
     wall = time.perf_counter() - t0
+    # The model's inputs: the Flying Platform's 9 thrust components, a multirotor's N rotors.
+    n_in = int(controller.model.n_inputs)
+    produced = produced[:, :n_in]
+    names = INPUT_NAMES if n_in == 9 else tuple(f"T_{i + 1}" for i in range(n_in))
     index = np.arange(len(ticks))
-    mine_out, mine_rows = _output_ticks(ticks)
+    mine_out, mine_rows = _output_ticks(ticks, n_in)
     can_cmp: CanComparison | None = None
     p = controller.model.params
+    # The candump comparison decodes the Flying Platform's fans and flaps only (for now).
+    can_comparable = n_in == 9 and hasattr(p, "max_fan_thrust_n")
 
     def compare_can(
         mine: npt.NDArray[np.int64], can_log: Path, theirs: npt.NDArray[np.int64], cfg_: Path
@@ -302,25 +307,25 @@ def replay(
         )  # fmt: skip
 
     if against is None:
-        reference, ref_index = ticks.u, index
+        reference, ref_index = ticks.u[:, :n_in], index
         length_difference = 0
         can_log = can_log_of(log)
-        if can_log is not None:
+        if can_log is not None and can_comparable:
             can_cmp = compare_can(mine_out, can_log, mine_rows, cfg)
     else:
         other_cfg = config or default_config(against)
         other = recorded_ticks(against, other_cfg)
         can_log = can_log_of(against)
-        if can_log is not None:
-            theirs_out, theirs_rows = _output_ticks(other)
+        if can_log is not None and can_comparable:
+            theirs_out, theirs_rows = _output_ticks(other, n_in)
             m = min(len(mine_out), len(theirs_out))
             can_cmp = compare_can(mine_out[:m], can_log, theirs_rows[:m], other_cfg)
         mine = np.flatnonzero(np.isfinite(produced).all(axis=1))
-        theirs = np.flatnonzero(np.isfinite(other.u).all(axis=1))
+        theirs = np.flatnonzero(np.isfinite(other.u[:, :n_in]).all(axis=1))
         n = min(len(mine), len(theirs))
         length_difference = len(theirs) - len(mine)
         reference = np.full_like(produced, np.nan)
-        reference[mine[:n]] = other.u[theirs[:n]]
+        reference[mine[:n]] = other.u[theirs[:n], :n_in]
         ref_index = index
     both = np.isfinite(produced).all(axis=1) & np.isfinite(reference).all(axis=1)
     dev = np.abs(produced - reference)
@@ -337,7 +342,7 @@ def replay(
     if compared:
         k = int(np.argmax(np.where(both, per_tick, -1.0)))
         j = int(np.argmax(dev[k]))
-        worst = (k, float(ticks.t_s[k] - ticks.t_s[0]), INPUT_NAMES[j])
+        worst = (k, float(ticks.t_s[k] - ticks.t_s[0]), names[j])
         values = (float(produced[k, j]), float(reference[ref_index[k], j]))
     else:
         worst, values = (-1, math.nan, ""), (math.nan, math.nan)

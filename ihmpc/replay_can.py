@@ -154,6 +154,10 @@ def compare_commands(
         can_log, node_id=cc.node_id, esc_indices=cc.esc_indices, actuator_ids=cc.actuator_ids
     )
     have = theirs < len(cmds)
+    # The log's last command cut between its frames (the bus or the process went away in the
+    # middle of the tick's transfers: its servo angles are missing) is not a deviation.
+    if len(cmds) and cmds.flap_rad.shape[1] and np.isnan(cmds.flap_rad[-1]).all():
+        have &= theirs != len(cmds) - 1
     mine, theirs = mine[have], theirs[have]
     fans, flaps = _expected_can(controls[mine], max_flap_rad)
     rec_fans = cmds.fan_raw[theirs]

@@ -185,14 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         # Imported only for a CAN link: the dronecan package costs ~0.2 s to load.
         from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 
-        if vehicle.kind != "flying_platform":
-            print("ihmpc-sitl: --can-link: not yet for a multirotor", file=sys.stderr)
-            return EXIT_USAGE
-        can_bus = CanBusEmulator(
-            CanSitlConfig(),
-            max_thrust_n=float(vehicle.layout.motor_max_thrust_n[0]),
-            max_flap_rad=float(vehicle.layout.servo_limit_rad[0]),
-        )
+        can_bus = CanBusEmulator(CanSitlConfig(), layout=vehicle.layout)
     sim = Simulation(
         model=model,
         config=cfg,

@@ -9,11 +9,12 @@ WAIT_LINK,     nothing (the ESCs stay stopped: they never got a command, or time
 WAIT_STATE
 ACTIVE         the controller's output
 HOLD           the predicted input ũ(t) of the last good solution, as with MAVLink
-FAILSAFE       for ``failsafe_command_s``: a level descent command — every fan at
-               ``failsafe_thrust_fraction`` of its hover thrust, flaps at 0 rad; then for
-               ``stop_command_s``: zero thrust (RawCommand 0) and flaps at 0 rad; then nothing,
-               so every ESC and servo reaches its own command timeout
-stop           (SIGTERM) three ticks' worth of zero thrust / flaps at 0 rad, then nothing
+FAILSAFE       for ``failsafe_command_s``: a level descent command — the hover trim input
+               scaled by ``failsafe_thrust_fraction`` (every motor at that fraction of its
+               hover thrust, the Flying Platform's flaps at 0 rad); then for
+               ``stop_command_s``: zero thrust (RawCommand 0) and servos at 0 rad; then
+               nothing, so every ESC and servo reaches its own command timeout
+stop           (SIGTERM) three ticks' worth of zero thrust / servos at 0 rad, then nothing
 =============  ==============================================================================
 
 Every command goes through :class:`daemon.actuators.ActuatorMap`'s final clamp first and
@@ -40,8 +41,9 @@ from daemon.can.log import CanLogWriter
 from daemon.can.node import CanNode, SilenceChange
 from daemon.can.transport import CanTransport, open_bus
 from daemon.config import CanConfig
-from daemon.errors import LinkError
+from daemon.errors import ConfigError, LinkError
 from daemon.supervisor import Mode
+from mpc.models.actuator_controls import ActuatorLayout
 
 logger = logging.getLogger(__name__)
 
@@ -49,9 +51,34 @@ FloatArray = npt.NDArray[np.float64]
 STOP_REPEATS = 3
 
 
-def zero_command() -> ActuatorCommand:
-    """The safe command: fans at 0 N, flaps at 0 rad."""
-    return ActuatorCommand(np.zeros(3), np.zeros((3, 2)))
+def zero_command(n_motors: int, n_servos: int) -> ActuatorCommand:
+    """The safe command: every motor at 0 N, every servo at 0 rad."""
+    return ActuatorCommand(np.zeros(n_motors), np.zeros(n_servos))
+
+
+def check_can_layout(cfg: CanConfig, layout: ActuatorLayout, *, source: str | None = None) -> None:
+    """``[can] esc_indices`` and ``actuator_ids`` against the vehicle's motors and servos.
+
+    Raises
+    ------
+    ConfigError
+        ``source: can.esc_indices: …`` (or ``can.actuator_ids``; no ``source: `` without a
+        source) when the counts differ.
+    """
+    m, s = layout.n_motors, layout.n_servos
+    where = f"{source}: " if source else ""
+    if len(cfg.esc_indices) != m:
+        raise ConfigError(
+            f"{where}can.esc_indices: {len(cfg.esc_indices)} indices for the vehicle's {m}"
+            f" motors: one RawCommand element per motor, in the motor order (e.g."
+            f" {list(range(m))})"
+        )
+    if len(cfg.actuator_ids) != s:
+        example = list(range(1, s + 1)) if s else "[] (no servo)"
+        raise ConfigError(
+            f"{where}can.actuator_ids: {len(cfg.actuator_ids)} ids for the vehicle's {s}"
+            f" servos: one actuator id per servo, in group-1 order (e.g. {example})"
+        )
 
 
 class CanBackend:
@@ -60,23 +87,28 @@ class CanBackend:
     Parameters
     ----------
     cfg : CanConfig
-        ``[can]``.
-    max_thrust_n : float
-        Fan thrust at RawCommand 8191, N (``params.max_fan_thrust_n``).
-    max_flap_rad : float
-        Flap limit, rad (``params.flap_limit_rad``).
+        ``[can]``; ``esc_indices`` one per motor, ``actuator_ids`` one per servo
+        (:func:`check_can_layout`).
+    layout : ActuatorLayout
+        The vehicle's motors (thrust at RawCommand 8191, N) and servos (limits, rad).
     failsafe_command : ActuatorCommand
         The FAILSAFE descent command (already through the final clamp).
     start_s : float
         Monotonic start time, s.
+    clock : callable, optional
+        The daemon's clock, to stamp what is received; None: the transport's monotonic stamp.
+
+    Raises
+    ------
+    ConfigError
+        ``[can]`` does not match the layout.
     """
 
     def __init__(
         self,
         cfg: CanConfig,
         *,
-        max_thrust_n: float,
-        max_flap_rad: float,
+        layout: ActuatorLayout,
         failsafe_command: ActuatorCommand,
         start_s: float,
         clock: Callable[[], float] | None = None,
@@ -86,32 +118,35 @@ class CanBackend:
         # ages count in the same time as the ticks); None: the transport's monotonic stamp.
         self._clock = clock
         self.name = "can"
-        self.max_thrust_n = float(max_thrust_n)
+        check_can_layout(cfg, layout)
+        self.layout = layout
+        m, s = layout.n_motors, layout.n_servos
         self.node = CanNode(
             node_id=cfg.node_id,
             priority=cfg.priority,
             node_status_priority=cfg.node_status_priority,
             esc_indices=cfg.esc_indices,
             actuator_ids=cfg.actuator_ids,
-            max_flap_rad=max_flap_rad,
+            layout=layout,
             status_timeout_s=cfg.status_timeout_s,
             start_s=start_s,
         )
-        fan = np.asarray(failsafe_command.fan_thrust_n, dtype=np.float64)
-        flap = np.asarray(failsafe_command.flap_rad, dtype=np.float64)
-        if not (fan.shape == (3,) and flap.shape == (3, 2)):
-            raise ValueError("failsafe_command must have 3 fan thrusts and 3×2 flap angles")
-        if not (np.isfinite(fan).all() and np.isfinite(flap).all()):
+        motor = np.asarray(failsafe_command.motor_thrust_n, dtype=np.float64).reshape(-1)
+        servo = np.asarray(failsafe_command.servo_rad, dtype=np.float64).reshape(-1)
+        if not (motor.size == m and servo.size == s):
+            raise ValueError(f"failsafe_command must have {m} motor thrusts and {s} servo angles")
+        if not (np.isfinite(motor).all() and np.isfinite(servo).all()):
             raise ValueError("failsafe_command must be finite")
         self.failsafe_command = ActuatorCommand(
-            np.clip(fan, 0.0, self.max_thrust_n), np.clip(flap, -max_flap_rad, max_flap_rad)
+            np.clip(motor, 0.0, layout.motor_max_thrust_n),
+            np.clip(servo, -layout.servo_limit_rad, layout.servo_limit_rad),
         )
-        self.zero_command = zero_command()
+        self.zero_command = zero_command(m, s)
         # The latest esc.Status and actuator.Status, copied into each tick record.
-        self._esc_rpm = np.full(3, math.nan)
-        self._esc_current_a = np.full(3, math.nan)
-        self._esc_age_s = np.full(3, math.nan)
-        self._servo_position_rad = np.full(6, math.nan)
+        self._esc_rpm = np.full(m, math.nan)
+        self._esc_current_a = np.full(m, math.nan)
+        self._esc_age_s = np.full(m, math.nan)
+        self._servo_position_rad = np.full(s, math.nan)
         self.log: CanLogWriter | None = None
         self.transport = CanTransport(
             opener=lambda: open_bus(
@@ -137,13 +172,14 @@ class CanBackend:
         start_s: float,
         clock: Callable[[], float] | None = None,
     ) -> CanBackend:
-        """The backend of a vehicle's actuator map: its limits, and the FAILSAFE descent
-        command — the trim scaled by ``failsafe_thrust_fraction``, through the final clamp."""
+        """The backend of a vehicle's actuator map: its layout, and the FAILSAFE descent
+        command — the trim input scaled by ``failsafe_thrust_fraction`` (the Flying Platform:
+        every fan at that fraction of hover thrust, flaps 0 rad; a multirotor: every rotor at
+        that fraction of its hover thrust), through the final clamp."""
         _, failsafe = actuators.command(actuators.trim_u * cfg.failsafe_thrust_fraction)
         return cls(
             cfg,
-            max_thrust_n=actuators.max_thrust_n,
-            max_flap_rad=actuators.max_flap_rad,
+            layout=actuators.layout,
             failsafe_command=failsafe,
             start_s=start_s,
             clock=clock,
@@ -179,7 +215,7 @@ class CanBackend:
             self.transport.start(loop, bus)
 
     def stop(self) -> None:
-        """The stop sequence: zero thrust, flaps at 0 rad, ``STOP_REPEATS`` times."""
+        """The stop sequence: zero thrust, servos at 0 rad, ``STOP_REPEATS`` times."""
         if not self.transport.connected:
             return
         for _ in range(STOP_REPEATS):
@@ -212,10 +248,8 @@ class CanBackend:
             self.log(msg)
 
     def send(self, command: ActuatorCommand, now_s: float) -> bool:
-        """One tick's RawCommand and ArrayCommand."""
-        frames = self.node.physical_frames(
-            command.fan_thrust_n, command.flap_rad, max_thrust_n=self.max_thrust_n
-        )
+        """One tick's RawCommand (and ArrayCommand, with servos)."""
+        frames = self.node.physical_frames(command.motor_thrust_n, command.servo_rad)
         return self.transport.send(frames)
 
     # ------------------------------------------------------------------ FAILSAFE
@@ -243,7 +277,9 @@ class CanBackend:
         return command, self.send(command, now_s)
 
     def fill_status(self, row: Any, now_s: float) -> None:
-        """The ESCs' and servos' latest status into a tick record."""
+        """The ESCs' and servos' latest status into a tick record: motor ``i`` in element ``i``
+        of ``esc_*``, servo ``j`` in element ``j`` of ``servo_position_rad``, as far as the
+        record's fields are wide; elements no actuator fills are NaN."""
         row["servo_age_s"] = self.node.status_into(
             now_s,
             esc_rpm=self._esc_rpm,
@@ -251,10 +287,10 @@ class CanBackend:
             esc_age_s=self._esc_age_s,
             servo_position_rad=self._servo_position_rad,
         )
-        row["esc_rpm"] = self._esc_rpm
-        row["esc_current_a"] = self._esc_current_a
-        row["esc_age_s"] = self._esc_age_s
-        row["servo_position_rad"] = self._servo_position_rad
+        _put(row, "esc_rpm", self._esc_rpm)
+        _put(row, "esc_current_a", self._esc_current_a)
+        _put(row, "esc_age_s", self._esc_age_s)
+        _put(row, "servo_position_rad", self._servo_position_rad)
 
     # ------------------------------------------------------------------ status
     def node_status(self, now_s: float, *, health: int, mode: int, sub_mode: int) -> bool:
@@ -321,3 +357,14 @@ class CanBackend:
             f" can_foreign {d.foreign} can_malformed {d.malformed} can_crc {d.crc_errors}"
             f" can_commands {self.node.commands_sent}"
         )
+
+
+def _put(row: Any, name: str, values: FloatArray) -> None:
+    """``values`` into the record field ``name``: as many as fit, the rest NaN."""
+    field = row[name]
+    if field.shape == values.shape:
+        row[name] = values
+        return
+    n = min(field.shape[0], values.shape[0])
+    field[:] = math.nan
+    field[:n] = values[:n]

@@ -149,24 +149,46 @@ class CommandLog:
     ----------
     t_s : ndarray (N,)
         Unix time of the tick's RawCommand, s.
-    fan_raw : ndarray (N, 3)
-        RawCommand values of fans 1–3, 0 … 8191.
-    fan_fraction : ndarray (N, 3)
-        ``fan_raw / 8191``: fraction of ``max_fan_thrust_n``.
-    fan_control : ndarray (N, 3)
+    motor_raw : ndarray (N, M)
+        RawCommand values of motors 1 … M (``esc_indices`` order), 0 … 8191.
+    motor_fraction : ndarray (N, M)
+        ``motor_raw / 8191``: fraction of each motor's thrust at control +1.
+    motor_control : ndarray (N, M)
         The same as the normalised control of group 0 (−1 ↔ 0 N, +1 ↔ full thrust).
-    flap_rad : ndarray (N, 6)
-        Flap angles, rad, group-1 order (NaN where the tick's ArrayCommand lacks one).
+    servo_rad : ndarray (N, S)
+        Servo angles, rad, group-1 order (NaN where the tick's ArrayCommand lacks one; S = 0
+        for a vehicle with no servo).
     """
 
     t_s: FloatArray
-    fan_raw: npt.NDArray[np.int64]
-    fan_fraction: FloatArray
-    fan_control: FloatArray
-    flap_rad: FloatArray
+    motor_raw: npt.NDArray[np.int64]
+    motor_fraction: FloatArray
+    motor_control: FloatArray
+    servo_rad: FloatArray
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+    # The Flying Platform's names (fans and flaps), as ``ihmpc`` reads them.
+    @property
+    def fan_raw(self) -> npt.NDArray[np.int64]:
+        """:attr:`motor_raw`."""
+        return self.motor_raw
+
+    @property
+    def fan_fraction(self) -> FloatArray:
+        """:attr:`motor_fraction`."""
+        return self.motor_fraction
+
+    @property
+    def fan_control(self) -> FloatArray:
+        """:attr:`motor_control`."""
+        return self.motor_control
+
+    @property
+    def flap_rad(self) -> FloatArray:
+        """:attr:`servo_rad`."""
+        return self.servo_rad
 
 
 def _decoded(
@@ -194,7 +216,8 @@ def read_commands(
 ) -> CommandLog:
     """Decode the commands ``node_id`` sent (frames flagged ``T``) from a candump ``.log``.
 
-    Each RawCommand starts a tick; the ArrayCommand that follows it completes it.
+    Each RawCommand starts a tick; the ArrayCommand that follows it (a vehicle with servos)
+    completes it.
 
     Parameters
     ----------
@@ -203,33 +226,34 @@ def read_commands(
     node_id : int
         The daemon's node id (``[can] node_id``).
     esc_indices, actuator_ids : sequences
-        ``[can] esc_indices`` and ``[can] actuator_ids``.
+        ``[can] esc_indices`` (one per motor) and ``[can] actuator_ids`` (one per servo; empty
+        for a vehicle with no servo). Defaults: the Flying Platform's.
     """
     t: list[float] = []
-    fans: list[list[int]] = []
-    flaps: list[list[float]] = []
+    motors: list[list[int]] = []
+    servos: list[list[float]] = []
     pos = {aid: j for j, aid in enumerate(actuator_ids)}
     for tr in _decoded(path, sent=True, source_node_id=node_id):
         try:
             if tr.data_type_id == RawCommand.DATA_TYPE_ID:
                 raw = RawCommand.decode(tr.payload).cmd
                 t.append(tr.t_s)
-                fans.append([raw[i] if i < len(raw) else 0 for i in esc_indices])
-                flaps.append([float("nan")] * len(actuator_ids))
-            elif tr.data_type_id == ArrayCommand.DATA_TYPE_ID and flaps:
+                motors.append([raw[i] if i < len(raw) else 0 for i in esc_indices])
+                servos.append([float("nan")] * len(actuator_ids))
+            elif tr.data_type_id == ArrayCommand.DATA_TYPE_ID and servos:
                 for c in ArrayCommand.decode(tr.payload).commands:
                     if c.actuator_id in pos:
-                        flaps[-1][pos[c.actuator_id]] = c.command_value
+                        servos[-1][pos[c.actuator_id]] = c.command_value
         except DsdlError:
             continue
-    fan_raw = np.array(fans, dtype=np.int64).reshape(-1, len(esc_indices))
-    frac = fan_raw / RAW_COMMAND_MAX
+    motor_raw = np.array(motors, dtype=np.int64).reshape(len(t), len(esc_indices))
+    frac = motor_raw / RAW_COMMAND_MAX
     return CommandLog(
         np.array(t, dtype=np.float64),
-        fan_raw,
+        motor_raw,
         frac,
         2.0 * frac - 1.0,
-        np.array(flaps, dtype=np.float64).reshape(-1, len(actuator_ids)),
+        np.array(servos, dtype=np.float64).reshape(len(t), len(actuator_ids)),
     )
 
 

@@ -1,17 +1,21 @@
 """The daemon's DroneCAN node, without I/O: controls → command frames, NodeStatus, status watch.
 
-Commands (each tick, in this order, one transfer each):
+The vehicle is M motors and S servos (:class:`mpc.models.actuator_controls.ActuatorLayout`: the
+Flying Platform's 3 fans and 6 flaps, a multirotor's N rotors and no servo). Commands (each tick,
+in this order, one transfer each):
 
-* esc.RawCommand (1030): element ``esc_indices[i]`` is fan ``i + 1``:
-  ``round((c + 1) / 2 · 8191)`` of the fan's normalised control ``c`` ∈ [−1, 1], i.e. linear in
-  thrust, 0 ↔ 0 N (motor stopped), 8191 ↔ ``max_fan_thrust_n``; elements no fan uses are 0.
-* actuator.ArrayCommand (1010): six commands, ``actuator_ids`` in group-1 order (fan 1 flap a,
-  fan 1 flap b, fan 2 a, …), COMMAND_TYPE_POSITION, the flap angle in rad (float16).
+* esc.RawCommand (1030): element ``esc_indices[i]`` is motor ``i + 1``:
+  ``round((c + 1) / 2 · 8191)`` of the motor's normalised control ``c`` ∈ [−1, 1], i.e. linear in
+  thrust, 0 ↔ 0 N (motor stopped), 8191 ↔ the motor's ``motor_max_thrust_n``; elements no motor
+  uses are 0.
+* actuator.ArrayCommand (1010), only when the vehicle has servos: S commands, ``actuator_ids`` in
+  group-1 order (the Flying Platform: fan 1 flap a, fan 1 flap b, fan 2 a, …),
+  COMMAND_TYPE_POSITION, the angle in rad (float16).
 
 The input is the output of :meth:`daemon.actuators.ActuatorMap.command` — already through the
 final clamp — and is clamped again here on the way to integers and float16: a non-finite value
-becomes the channel's safe value (fan 0, flap 0 rad), the RawCommand is kept in [0, 8191], a
-flap never exceeds ±``max_flap_rad`` even after float16 rounding.
+becomes the channel's safe value (motor 0, servo 0 rad), the RawCommand is kept in [0, 8191], a
+servo never exceeds ±its limit even after float16 rounding.
 
 Status: esc.Status (by ``esc_index``) and actuator.Status (by ``actuator_id``) are kept with their
 receive time; an ESC or servo that has not reported for ``status_timeout_s`` is *silent*
@@ -42,23 +46,26 @@ from daemon.can.dsdl import (
     float16_bits,
     float16_value,
 )
+from mpc.models.actuator_controls import N_CONTROLS, ActuatorLayout
 
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-N_FANS = 3
-N_FLAPS = 6
+MAX_ESC_INDEX = 19
+"""RawCommand holds at most 20 elements (``int14[<=20]``)."""
+SERVO_MASK_SHIFT = 8
+"""NodeStatus vendor code: bit ``i`` is motor ``i + 1`` silent, bit ``8 + j`` servo ``j + 1``."""
 
 
 def fan_raw_command(control: float) -> int:
-    """Normalised fan control (−1 ↔ 0 N, +1 ↔ full thrust) → RawCommand value 0 … 8191."""
+    """Normalised motor control (−1 ↔ 0 N, +1 ↔ full thrust) → RawCommand value 0 … 8191."""
     if not math.isfinite(control):
         return 0
     return min(max(round((control + 1.0) * 0.5 * RAW_COMMAND_MAX), 0), RAW_COMMAND_MAX)
 
 
 def flap_position(angle_rad: float, limit_rad: float) -> float:
-    """Flap angle clamped to ±limit, rounded to a float16 that is still within ±limit (rad)."""
+    """Servo angle clamped to ±limit, rounded to a float16 that is still within ±limit (rad)."""
     if not math.isfinite(angle_rad):
         return 0.0
     a = min(max(angle_rad, -limit_rad), limit_rad)
@@ -66,6 +73,22 @@ def flap_position(angle_rad: float, limit_rad: float) -> float:
     if abs(float16_value(bits)) > limit_rad:
         bits -= 1  # one ulp towards zero (same sign, smaller magnitude)
     return float16_value(bits)
+
+
+def command_values(
+    controls: npt.ArrayLike, layout: ActuatorLayout
+) -> tuple[list[int], list[float]]:
+    """What the node puts on the bus for 16 normalised controls (groups 0 and 1, as
+    :meth:`daemon.actuators.ActuatorMap.controls` gives them): the RawCommand value of each
+    motor (M, 0 … 8191) and the float16 angle of each servo (S, rad, within ±its limit). Also
+    what ``ihmpc replay`` expects of a recorded tick."""
+    c = np.asarray(controls, dtype=np.float64)
+    motors = [fan_raw_command(float(c[i])) for i in range(layout.n_motors)]
+    servos = [
+        flap_position(float(c[N_CONTROLS + j]) * float(limit), float(limit))
+        for j, limit in enumerate(layout.servo_limit_rad)
+    ]
+    return motors, servos
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,12 +152,12 @@ class CanNode:
         Priority of the command transfers, 0 (highest) … 31.
     node_status_priority : int
         Priority of NodeStatus.
-    esc_indices : sequence of 3 int
-        RawCommand element of fan 1, 2, 3.
-    actuator_ids : sequence of 6 int
-        Actuator id of fan 1 flap a, fan 1 flap b, fan 2 a, fan 2 b, fan 3 a, fan 3 b.
-    max_flap_rad : float
-        Flap limit, rad.
+    esc_indices : sequence of M int
+        RawCommand element of motor 1, 2, … (distinct, 0 … 19).
+    actuator_ids : sequence of S int
+        Actuator id of servo 1, 2, … in group-1 order (distinct; empty with no servo).
+    layout : ActuatorLayout
+        The vehicle's motors (their thrust at RawCommand 8191) and servos (their limits).
     status_timeout_s : float
         Status older than this is silence, s.
     start_s : float
@@ -149,24 +172,27 @@ class CanNode:
         node_status_priority: int,
         esc_indices: Sequence[int],
         actuator_ids: Sequence[int],
-        max_flap_rad: float,
+        layout: ActuatorLayout,
         status_timeout_s: float,
         start_s: float,
     ) -> None:
-        if len(esc_indices) != N_FANS or len(set(esc_indices)) != N_FANS:
-            raise ValueError("esc_indices must be 3 distinct indices")
-        if len(actuator_ids) != N_FLAPS or len(set(actuator_ids)) != N_FLAPS:
-            raise ValueError("actuator_ids must be 6 distinct ids")
-        if not all(0 <= i < 20 for i in esc_indices):
-            raise ValueError("ESC indices must be in [0, 19]")
-        if not (math.isfinite(max_flap_rad) and max_flap_rad > 0):
-            raise ValueError("max_flap_rad must be > 0")
+        m, s = layout.n_motors, layout.n_servos
+        if len(esc_indices) != m or len(set(esc_indices)) != m:
+            raise ValueError(f"esc_indices must be {m} distinct indices, one per motor")
+        if len(actuator_ids) != s or len(set(actuator_ids)) != s:
+            raise ValueError(f"actuator_ids must be {s} distinct ids, one per servo")
+        if not all(0 <= i <= MAX_ESC_INDEX for i in esc_indices):
+            raise ValueError(f"ESC indices must be in [0, {MAX_ESC_INDEX}]")
         self.node_id = node_id
         self.priority = priority
         self.node_status_priority = node_status_priority
         self.esc_indices = tuple(esc_indices)
         self.actuator_ids = tuple(actuator_ids)
-        self.max_flap_rad = max_flap_rad
+        self.layout = layout
+        self.n_motors = m
+        self.n_servos = s
+        self._motor_max = [float(t) for t in layout.motor_max_thrust_n]
+        self._servo_limit = [float(a) for a in layout.servo_limit_rad]
         self.status_timeout_s = status_timeout_s
         self.start_s = start_s
         self.encoder = TransferEncoder(source_node_id=node_id)
@@ -181,45 +207,50 @@ class CanNode:
 
     # ------------------------------------------------------------------ commands
     def command_frames(self, controls: FloatArray) -> list[CanFrame]:
-        """RawCommand then ArrayCommand frames for one tick.
+        """RawCommand (then ArrayCommand, with servos) frames for one tick.
 
         Parameters
         ----------
         controls : array (16,)
-            Groups 0 and 1 as :class:`daemon.actuators.ActuatorMap` returns them (fans at 0…2,
-            flaps at 8…13, normalised to [−1, 1]).
+            Groups 0 and 1 as :class:`daemon.actuators.ActuatorMap` returns them (motors at
+            0 … M−1, servos at 8 … 8+S−1, normalised to [−1, 1]).
         """
-        fans = [fan_raw_command(float(controls[i])) for i in range(N_FANS)]
-        flaps = [float(controls[8 + j]) * self.max_flap_rad for j in range(N_FLAPS)]
-        return self.frames(fans, flaps)
+        motors = [fan_raw_command(float(controls[i])) for i in range(self.n_motors)]
+        servos = [
+            float(controls[N_CONTROLS + j]) * limit for j, limit in enumerate(self._servo_limit)
+        ]
+        return self.frames(motors, servos)
 
-    def physical_frames(
-        self, fan_thrust_n: FloatArray, flap_rad: FloatArray, *, max_thrust_n: float
-    ) -> list[CanFrame]:
-        """RawCommand then ArrayCommand frames from a physical command: fan thrusts (3,), N,
-        with RawCommand's 0…8191 spanning 0…``max_thrust_n``; flap angles (3, 2), rad."""
-        fans = [fan_raw_command(2.0 * float(t) / max_thrust_n - 1.0) for t in fan_thrust_n]
-        return self.frames(fans, [float(a) for a in np.asarray(flap_rad).reshape(-1)])
+    def physical_frames(self, motor_thrust_n: FloatArray, servo_rad: FloatArray) -> list[CanFrame]:
+        """RawCommand (then ArrayCommand) frames of a physical command: motor thrusts (M,), N,
+        each motor's RawCommand 0 … 8191 spanning 0 … its ``motor_max_thrust_n``; servo angles
+        (S values, any shape), rad."""
+        motors = [
+            fan_raw_command(2.0 * float(t) / top - 1.0)
+            for t, top in zip(motor_thrust_n, self._motor_max, strict=True)
+        ]
+        return self.frames(motors, [float(a) for a in np.asarray(servo_rad).reshape(-1)])
 
-    def frames(self, fan_raw: Sequence[int], flap_rad: Sequence[float]) -> list[CanFrame]:
-        """Frames of one RawCommand (fan values 0…8191) and one ArrayCommand (flap angles, rad)."""
+    def frames(self, motor_raw: Sequence[int], servo_rad: Sequence[float]) -> list[CanFrame]:
+        """Frames of one RawCommand (motor values 0 … 8191) and, with servos, one ArrayCommand
+        (servo angles, rad)."""
         cmd = [0] * self._raw_len
-        for fan, index in enumerate(self.esc_indices):
-            v = int(fan_raw[fan])
+        for motor, index in enumerate(self.esc_indices):
+            v = int(motor_raw[motor])
             cmd[index] = min(max(v, 0), RAW_COMMAND_MAX)
-        raw = RawCommand(tuple(cmd))
-        arr = ArrayCommand(
-            tuple(
-                ActuatorCommand(
-                    aid,
-                    ActuatorCommand.POSITION,
-                    flap_position(float(flap_rad[j]), self.max_flap_rad),
+        out = self._encode(RawCommand(tuple(cmd)), self.priority)
+        if self.n_servos:
+            arr = ArrayCommand(
+                tuple(
+                    ActuatorCommand(
+                        aid,
+                        ActuatorCommand.POSITION,
+                        flap_position(float(servo_rad[j]), self._servo_limit[j]),
+                    )
+                    for j, aid in enumerate(self.actuator_ids)
                 )
-                for j, aid in enumerate(self.actuator_ids)
             )
-        )
-        out = self._encode(raw, self.priority)
-        out += self._encode(arr, self.priority)
+            out += self._encode(arr, self.priority)
         self.commands_sent += 1
         return out
 
@@ -268,24 +299,24 @@ class CanNode:
         esc_age_s: FloatArray,
         servo_position_rad: FloatArray,
     ) -> float:
-        """The latest status of each fan and flap, written into preallocated arrays.
+        """The latest status of each motor and servo, written into preallocated arrays.
 
         Parameters
         ----------
         now_s : float
             Monotonic time, s (ages count to it).
-        esc_rpm, esc_current_a, esc_age_s : arrays (3,), written
-            Fans 1–3 (``esc_indices`` order): rpm, rev/min; current, A; age of the last
-            esc.Status, s. NaN for a fan never heard.
-        servo_position_rad : array (6,), written
-            Flaps in group-1 order (``actuator_ids``): the last actuator.Status position, rad;
-            NaN for a flap never heard.
+        esc_rpm, esc_current_a, esc_age_s : arrays (M,), written
+            Motors 1 … M (``esc_indices`` order): rpm, rev/min; current, A; age of the last
+            esc.Status, s. NaN for a motor never heard.
+        servo_position_rad : array (S,), written
+            Servos in group-1 order (``actuator_ids``): the last actuator.Status position, rad;
+            NaN for a servo never heard.
 
         Returns
         -------
         float
-            Age of the stalest flap's last actuator.Status, s: NaN if no flap has reported,
-            inf if some have and another never has.
+            Age of the stalest servo's last actuator.Status, s: NaN if no servo has reported
+            (or there is none), inf if some have and another never has.
         """
         nan = math.nan
         for i, idx in enumerate(self.esc_indices):
@@ -319,14 +350,15 @@ class CanNode:
         return math.inf if s is None else now_s - s.t_s
 
     def silent_mask(self, now_s: float) -> int:
-        """Bits 0–2: fans 1–3 silent; bits 8–13: flaps (group-1 order) silent."""
+        """Bit ``i``: motor ``i + 1`` silent (bits 0 … M−1); bit ``8 + j``: servo ``j + 1``
+        (group-1 order) silent. The Flying Platform: bits 0–2 fans, 8–13 flaps."""
         mask = 0
         for i, idx in enumerate(self.esc_indices):
             if self._age(self.esc_status, idx, now_s) > self.status_timeout_s:
                 mask |= 1 << i
         for j, aid in enumerate(self.actuator_ids):
             if self._age(self.actuator_status, aid, now_s) > self.status_timeout_s:
-                mask |= 1 << (8 + j)
+                mask |= 1 << (SERVO_MASK_SHIFT + j)
         return mask
 
     def silence_changes(self, now_s: float) -> list[SilenceChange]:

@@ -3,7 +3,8 @@ nodes behind it (``ihmpc-sitl --can-link PATH``; docs/can.md).
 
 ``slcan``      sans-I/O Lawicel protocol of the adapter (host commands in, frames and replies out)
 ``transfers``  DroneCAN message objects ↔ frames on the ``dronecan`` package (pydronecan), no bus
-``nodes``      three emulated ESC nodes and one servo node: command timeouts, status messages; and
+``nodes``      emulated ESC nodes (one per motor) and a servo node (with servos): command
+               timeouts, status messages; and
                :class:`~sitl.can.nodes.CanBusEmulator`, what :class:`sitl.sim.Simulation` drives
 
 The SITL never imports the daemon: the DroneCAN on the wire is pydronecan's, the daemon's is its

@@ -1,15 +1,18 @@
 """Emulated DroneCAN actuator nodes and the bus they sit on; no I/O, sim time passed in.
 
-* Three ESC nodes (ids ``esc_node_ids``), each following element ``esc_indices[i]`` of every
-  esc.RawCommand (1030) from any node: thrust = ``max(cmd, 0) / 8191 · max_fan_thrust_n``
-  (linear, no reverse on a ducted fan). If no RawCommand arrives for ``command_timeout_s`` the
-  ESC stops its motor (command 0), as DroneCAN ESC firmware does after its command timeout; the
-  fan spins down with the plant's lag. esc.Status (1034) at ``esc_status_rate_hz``.
-* One servo node (id ``servo_node_id``) with the six flaps ``actuator_ids``: each
+The vehicle is M motors and S servos (an :class:`~mpc.models.actuator_controls.ActuatorLayout`:
+the Flying Platform's 3 fans and 6 flaps, a multirotor's N rotors and no servo):
+
+* M ESC nodes (ids ``esc_node_ids``), ESC ``i`` following element ``esc_indices[i]`` of every
+  esc.RawCommand (1030) from any node: thrust = ``max(cmd, 0) / 8191 · T_max,i`` (linear, no
+  reverse). If no RawCommand arrives for ``command_timeout_s`` the ESC stops its motor (command
+  0), as DroneCAN ESC firmware does after its command timeout; the motor spins down with the
+  plant's lag. esc.Status (1034) at ``esc_status_rate_hz``.
+* With servos, one servo node (id ``servo_node_id``) with the S servos ``actuator_ids``: each
   actuator.ArrayCommand (1010) element for one of its ids with COMMAND_TYPE_POSITION sets that
-  flap (rad); COMMAND_TYPE_UNITLESS (−1 … 1) is scaled by the flap limit; other types and
-  non-finite values are ignored (counted). No command for ``command_timeout_s``: every flap goes
-  to 0 rad. actuator.Status (1011) per flap at ``actuator_status_rate_hz``.
+  servo (rad); COMMAND_TYPE_UNITLESS (−1 … 1) is scaled by the servo's limit; other types and
+  non-finite values are ignored (counted). No command for ``command_timeout_s``: every servo
+  goes to 0 rad. actuator.Status (1011) per servo at ``actuator_status_rate_hz``.
 * Every node sends NodeStatus (341) at 1 Hz.
 
 :class:`CanBusEmulator` is what the simulation drives: bytes from the slcan pty in, commands to
@@ -25,6 +28,7 @@ daemon's codec: the two ends of the link are independent implementations.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 from collections.abc import Callable
@@ -33,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc.models.actuator_controls import ActuatorLayout
 from sitl.can.slcan import BusFrame, SlcanAdapter
 from sitl.can.transfers import (
     ACTUATOR_STATUS,
@@ -60,14 +65,24 @@ FloatArray = NDArray[np.float64]
 EventSink = Callable[[float, str, str], None]
 
 
+FIRST_ESC_NODE_ID = 20
+"""Node id of ESC 1 when ``esc_node_ids`` is not given (ESC ``i``: ``20 + i``)."""
+
+
 @dataclass(frozen=True)
 class CanSitlConfig:
-    """The emulated nodes (defaults match ``[can]`` of configs/flying_platform.toml)."""
+    """The emulated nodes.
 
-    esc_node_ids: tuple[int, int, int] = (20, 21, 22)
-    esc_indices: tuple[int, int, int] = (0, 1, 2)
+    ``None`` (the defaults) numbers them for the vehicle's M motors and S servos
+    (:meth:`for_vehicle`): ESC nodes 20, 21, …, ESC indices 0 … M−1 (PX4's motor order),
+    actuator ids 1 … S — for the Flying Platform the ``[can]`` of configs/flying_platform.toml
+    (ESC nodes 20–22, indices 0–2, actuators 1–6).
+    """
+
+    esc_node_ids: tuple[int, ...] | None = None
+    esc_indices: tuple[int, ...] | None = None
     servo_node_id: int = 30
-    actuator_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    actuator_ids: tuple[int, ...] | None = None
     command_timeout_s: float = 0.5  # ESC/servo command timeout, s
     esc_status_rate_hz: float = 10.0
     actuator_status_rate_hz: float = 10.0
@@ -76,6 +91,32 @@ class CanSitlConfig:
     supply_voltage_v: float = 22.2  # 6S
     max_rpm: float = 30000.0  # at full thrust
     max_current_a: float = 60.0  # at full thrust
+
+    def for_vehicle(self, n_motors: int, n_servos: int) -> CanSitlConfig:
+        """This configuration with every ``None`` numbered for M motors and S servos.
+
+        Raises
+        ------
+        ValueError
+            A given tuple has another length than its actuators, or repeats a value.
+        """
+        esc_nodes = self.esc_node_ids
+        if esc_nodes is None:
+            esc_nodes = tuple(FIRST_ESC_NODE_ID + i for i in range(n_motors))
+        indices = self.esc_indices if self.esc_indices is not None else tuple(range(n_motors))
+        ids = self.actuator_ids if self.actuator_ids is not None else tuple(range(1, n_servos + 1))
+        for name, values, n in (
+            ("esc_node_ids", esc_nodes, n_motors),
+            ("esc_indices", indices, n_motors),
+            ("actuator_ids", ids, n_servos),
+        ):
+            if len(values) != n or len(set(values)) != n:
+                raise ValueError(f"{name}: {n} distinct values needed, got {values}")
+        if n_servos and self.servo_node_id in esc_nodes:
+            raise ValueError(f"servo_node_id {self.servo_node_id} is an ESC's node id too")
+        return dataclasses.replace(
+            self, esc_node_ids=esc_nodes, esc_indices=indices, actuator_ids=ids
+        )
 
 
 @dataclass
@@ -107,11 +148,14 @@ class CanBusEmulator:
     Parameters
     ----------
     config : CanSitlConfig
-        Node ids, indices, timeouts, rates.
-    max_thrust_n : float
-        Fan thrust at RawCommand 8191, N.
-    max_flap_rad : float
-        Flap limit, rad.
+        Node ids, indices, timeouts, rates (``None`` ids numbered for the layout).
+    max_thrust_n : float, optional
+        The Flying Platform's fan thrust at RawCommand 8191, N (without ``layout``).
+    max_flap_rad : float, optional
+        The Flying Platform's flap limit, rad (without ``layout``).
+    layout : ActuatorLayout, optional
+        The vehicle's motors (thrust at RawCommand 8191, N) and servos (limits, rad); None: the
+        Flying Platform's 3 fans of ``max_thrust_n`` and 6 flaps of ``max_flap_rad``.
     on_event : callable, optional
         ``(time_s, name, detail)`` for the events log.
     """
@@ -120,31 +164,50 @@ class CanBusEmulator:
         self,
         config: CanSitlConfig,
         *,
-        max_thrust_n: float,
-        max_flap_rad: float,
+        max_thrust_n: float | None = None,
+        max_flap_rad: float | None = None,
+        layout: ActuatorLayout | None = None,
         on_event: EventSink | None = None,
     ) -> None:
-        if len(config.actuator_ids) != 6:
-            raise ValueError("six actuator ids needed")
+        if layout is None:
+            if max_thrust_n is None or max_flap_rad is None:
+                raise ValueError("max_thrust_n and max_flap_rad are needed without a layout")
+            layout = ActuatorLayout(np.full(3, max_thrust_n), np.full(6, max_flap_rad))
+        m, s = layout.n_motors, layout.n_servos
+        config = config.for_vehicle(m, s)
+        assert config.esc_node_ids is not None and config.esc_indices is not None
+        assert config.actuator_ids is not None
         self.config = config
-        self.max_thrust_n = max_thrust_n
-        self.max_flap_rad = max_flap_rad
+        self.layout = layout
+        self.n_motors = m
+        self.n_servos = s
+        self._esc_node_ids: tuple[int, ...] = config.esc_node_ids
+        self._esc_indices: tuple[int, ...] = config.esc_indices
+        self._actuator_ids: tuple[int, ...] = config.actuator_ids
+        self._motor_max_n = layout.motor_max_thrust_n.copy()
+        self._servo_limit_rad = layout.servo_limit_rad.copy()
+        # Event wording: the Flying Platform's fans and flaps, any other vehicle's rotors.
+        self._motor_word = "fan" if s else "rotor"
         self.on_event = on_event
         self.adapter = SlcanAdapter()
         self.stats = CanStats()
         self.decoder = MessageDecoder()
         self.stats.decoder = self.decoder.counters
-        nodes = (*config.esc_node_ids, config.servo_node_id)
+        nodes = (*self._esc_node_ids, *((config.servo_node_id,) if s else ()))
         self._encoders = {n: MessageEncoder(source_node_id=n) for n in nodes}
         self._pending: collections.deque[tuple[BusFrame, float]] = collections.deque()
         self._tx = bytearray()
-        self.esc_cmd = np.zeros(3, dtype=np.int64)
-        self.esc_cmd_s = np.full(3, -math.inf)
-        self.flap_cmd_rad = np.zeros(6)
-        self.flap_cmd_s = np.full(6, -math.inf)
-        self._esc_timed_out = [True] * 3
-        self._servo_timed_out = [True] * 6
-        self._flap_pos = {aid: j for j, aid in enumerate(config.actuator_ids)}
+        self.esc_cmd = np.zeros(m, dtype=np.int64)
+        self.esc_cmd_s = np.full(m, -math.inf)
+        self.servo_cmd_rad = np.zeros(s)
+        self.servo_cmd_s = np.full(s, -math.inf)
+        self._esc_timed_out = [True] * m
+        self._servo_timed_out = [True] * s
+        self._servo_pos = {aid: j for j, aid in enumerate(self._actuator_ids)}
+        # Lockstep: a complete setpoint is a RawCommand and, with servos, an ArrayCommand.
+        self._setpoint_types = frozenset(
+            (RAW_COMMAND.default_dtid, *((ARRAY_COMMAND.default_dtid,) if s else ()))
+        )
         self.engaged_s: float | None = None
         self._got: set[int] = set()
         self._next_esc_s = 0.0
@@ -175,8 +238,9 @@ class CanBusEmulator:
         return out
 
     def complete_setpoint(self) -> bool:
-        """A RawCommand and an ArrayCommand both arrived since :meth:`clear_step` (lockstep)."""
-        return {RAW_COMMAND.default_dtid, ARRAY_COMMAND.default_dtid} <= self._got
+        """A RawCommand and (with servos) an ArrayCommand arrived since :meth:`clear_step`
+        (lockstep)."""
+        return self._setpoint_types <= self._got
 
     def clear_step(self) -> None:
         """Start collecting the next lockstep period's commands."""
@@ -217,10 +281,10 @@ class CanBusEmulator:
     def _on_raw(self, msg: Message, now_s: float) -> None:
         self.stats.raw_commands += 1
         cmd = list(msg.cmd)
-        for fan, index in enumerate(self.config.esc_indices):
+        for motor, index in enumerate(self._esc_indices):
             if index < len(cmd):
-                self.esc_cmd[fan] = cmd[index]
-                self.esc_cmd_s[fan] = now_s
+                self.esc_cmd[motor] = cmd[index]
+                self.esc_cmd_s[motor] = now_s
         if self.engaged_s is None:
             self.engaged_s = now_s
             logger.info("t=%.3f CAN engaged: actuators follow the ESC and servo nodes", now_s)
@@ -229,62 +293,66 @@ class CanBusEmulator:
     def _on_array(self, msg: Message, now_s: float) -> None:
         self.stats.array_commands += 1
         for c in msg.commands:
-            j = self._flap_pos.get(c.actuator_id)
+            j = self._servo_pos.get(c.actuator_id)
             v = c.command_value
             if j is None or not math.isfinite(v):
                 self.stats.ignored_commands += 1
                 continue
+            limit = float(self._servo_limit_rad[j])
             if c.command_type == COMMAND_TYPE_POSITION:
                 angle = v
             elif c.command_type == COMMAND_TYPE_UNITLESS:
-                angle = v * self.max_flap_rad
+                angle = v * limit
             else:
                 self.stats.ignored_commands += 1
                 continue
-            self.flap_cmd_rad[j] = min(max(angle, -self.max_flap_rad), self.max_flap_rad)
-            self.flap_cmd_s[j] = now_s
+            self.servo_cmd_rad[j] = min(max(angle, -limit), limit)
+            self.servo_cmd_s[j] = now_s
 
     # ------------------------------------------------------------------ plant side
     def actuator_commands(self, now_s: float) -> tuple[FloatArray, FloatArray]:
-        """Fan thrust commands (3,), N, and flap commands (3, 2), rad, after the node timeouts."""
+        """Motor thrust commands (M,), N, and servo commands (S,), rad (the Flying Platform:
+        fans 1–3; flaps 1a, 1b, 2a, …), after the node timeouts."""
         timeout = self.config.command_timeout_s
         esc_live = now_s - self.esc_cmd_s <= timeout
-        flap_live = now_s - self.flap_cmd_s <= timeout
-        for i in range(3):
+        servo_live = now_s - self.servo_cmd_s <= timeout
+        for i in range(self.n_motors):
             dead = not bool(esc_live[i])
             if dead and not self._esc_timed_out[i]:
                 self.stats.esc_timeouts += 1
-                self._event(now_s, "esc_timeout", f"fan {i + 1}: motor stopped")
+                self._event(now_s, "esc_timeout", f"{self._motor_word} {i + 1}: motor stopped")
             self._esc_timed_out[i] = dead
-        for j in range(6):
-            dead = not bool(flap_live[j])
+        for j in range(self.n_servos):
+            dead = not bool(servo_live[j])
             if dead and not self._servo_timed_out[j]:
                 self.stats.servo_timeouts += 1
                 self._event(now_s, "servo_timeout", f"flap {j}: to 0 rad")
             self._servo_timed_out[j] = dead
         raw = np.clip(self.esc_cmd, 0, RAW_COMMAND_MAX).astype(np.float64)
-        fan = np.where(esc_live, raw / RAW_COMMAND_MAX * self.max_thrust_n, 0.0)
-        flap = np.where(flap_live, self.flap_cmd_rad, 0.0).reshape(3, 2)
-        return fan, flap
+        motors = np.where(esc_live, raw / RAW_COMMAND_MAX * self._motor_max_n, 0.0)
+        servos = np.where(servo_live, self.servo_cmd_rad, 0.0)
+        return motors, servos
 
     def emit(self, now_s: float, actuators: FloatArray, commands: FloatArray) -> None:
         """Status messages due at ``now_s``.
 
         Parameters
         ----------
-        actuators : array (9,)
-            Actual fan thrusts, N, then flap angles, rad (after the plant's lag).
-        commands : array (9,)
+        actuators : array (M + S,)
+            Actual motor thrusts, N, then servo angles, rad (after the plant's lag).
+        commands : array (M + S,)
             The plant's current commands, same layout.
         """
         cfg = self.config
+        m = self.n_motors
         if self._start_s is None:
             self._start_s = now_s
         if now_s + 1e-9 >= self._next_esc_s:
             self._next_esc_s = now_s + 1.0 / cfg.esc_status_rate_hz
-            for i, node in enumerate(cfg.esc_node_ids):
-                frac = min(max(float(actuators[i]) / self.max_thrust_n, 0.0), 1.0)
-                cmd_frac = min(max(float(commands[i]) / self.max_thrust_n, 0.0), 1.0)
+            for i, node in enumerate(self._esc_node_ids):
+                top = float(self._motor_max_n[i])
+                frac = min(max(float(actuators[i]) / top, 0.0), 1.0)
+                cmd_frac = min(max(float(commands[i]) / top, 0.0), 1.0)
                 msg = ESC_STATUS(
                     error_count=0,
                     voltage=finite("voltage", cfg.supply_voltage_v),
@@ -292,15 +360,15 @@ class CanBusEmulator:
                     temperature=300.0,
                     rpm=round(cfg.max_rpm * math.sqrt(frac)),
                     power_rating_pct=round(100 * cmd_frac),
-                    esc_index=cfg.esc_indices[i],
+                    esc_index=self._esc_indices[i],
                 )
                 self._send(node, msg)
-        if now_s + 1e-9 >= self._next_act_s:
+        if self.n_servos and now_s + 1e-9 >= self._next_act_s:
             self._next_act_s = now_s + 1.0 / cfg.actuator_status_rate_hz
-            for j, aid in enumerate(cfg.actuator_ids):
+            for j, aid in enumerate(self._actuator_ids):
                 msg = ACTUATOR_STATUS(
                     actuator_id=aid,
-                    position=finite("position", actuators[3 + j]),
+                    position=finite("position", actuators[m + j]),
                     force=0.0,
                     speed=0.0,
                     power_rating_pct=127,  # unknown
@@ -309,8 +377,12 @@ class CanBusEmulator:
         if now_s + 1e-9 >= self._next_node_s:
             self._next_node_s = now_s + 1.0 / cfg.node_status_rate_hz
             uptime = int(now_s - self._start_s)
-            timed_out = [*self._esc_timed_out, any(self._servo_timed_out)]
-            for node, dead in zip((*cfg.esc_node_ids, cfg.servo_node_id), timed_out, strict=True):
+            nodes = list(self._esc_node_ids)
+            timed_out = list(self._esc_timed_out)
+            if self.n_servos:
+                nodes.append(cfg.servo_node_id)
+                timed_out.append(any(self._servo_timed_out))
+            for node, dead in zip(nodes, timed_out, strict=True):
                 health = HEALTH_WARNING if dead else HEALTH_OK
                 msg = NODE_STATUS(uptime_sec=uptime, health=health, mode=MODE_OPERATIONAL)
                 self._send(node, msg)

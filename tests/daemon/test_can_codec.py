@@ -33,9 +33,16 @@ from daemon.can.dsdl import (  # noqa: E402
     NodeStatus,
     RawCommand,
 )
-from daemon.can.node import CanNode, fan_raw_command, flap_position  # noqa: E402
+from daemon.can.node import (  # noqa: E402
+    CanNode,
+    command_values,
+    fan_raw_command,
+    flap_position,
+)
+from mpc.models.actuator_controls import ActuatorLayout  # noqa: E402
 
 LIMIT = math.radians(12.0)
+LAYOUT = ActuatorLayout([40.0] * 3, [LIMIT] * 6)  # the Flying Platform
 
 
 def _dronecan_decode(frames: list) -> Transfer:  # type: ignore[type-arg]
@@ -60,7 +67,7 @@ def _node(**kw: object) -> CanNode:
         node_status_priority=24,
         esc_indices=(0, 1, 2),
         actuator_ids=(1, 2, 3, 4, 5, 6),
-        max_flap_rad=LIMIT,
+        layout=LAYOUT,
         status_timeout_s=0.5,
         start_s=0.0,
     )
@@ -320,3 +327,65 @@ def test_status_into_gives_the_latest_status_per_fan_and_flap() -> None:
     for aid in (1, 2, 4, 5, 6):
         send(30, ActuatorStatus(aid, 0.0, 0.0, 0.0, 127), 1.2)
     assert node.status_into(1.5, **kw) == pytest.approx(0.4)  # the stalest: actuator 3
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    data=st.data(),
+    n_motors=st.integers(1, 8),
+    n_servos=st.integers(0, 8),
+    ticks=st.integers(1, 5),
+)
+def test_any_layout_decodes_with_dronecan(
+    data: st.DataObject, n_motors: int, n_servos: int, ticks: int
+) -> None:
+    """M motors (each its own thrust at 8191) and S servos (each its own limit): one RawCommand
+    element per motor, an ArrayCommand only with servos."""
+    top = data.draw(st.lists(st.floats(1.0, 50.0), min_size=n_motors, max_size=n_motors))
+    limits = data.draw(st.lists(st.floats(0.05, 1.0), min_size=n_servos, max_size=n_servos))
+    esc = tuple(data.draw(st.permutations(list(range(20))))[:n_motors])
+    ids = data.draw(
+        st.lists(st.integers(0, 255), min_size=n_servos, max_size=n_servos, unique=True)
+    )
+    c = np.array(data.draw(controls))
+    layout = ActuatorLayout(top, limits)
+    node = _node(esc_indices=esc, actuator_ids=ids, layout=layout)
+    for _ in range(ticks):
+        frames = node.command_frames(c)
+    raw_frames = [f for f in frames if (f.can_id >> 8) & 0xFFFF == 1030]
+    arr_frames = [f for f in frames if (f.can_id >> 8) & 0xFFFF == 1010]
+    assert len(raw_frames) + len(arr_frames) == len(frames)
+    cmd = list(_dronecan_decode(raw_frames).payload.cmd)
+    assert len(cmd) == max(esc) + 1
+    want_raw, want_servo = command_values(c, layout)
+    assert [cmd[i] for i in esc] == want_raw
+    assert want_raw == [fan_raw_command(float(c[i])) for i in range(n_motors)]
+    assert all(v == 0 for i, v in enumerate(cmd) if i not in esc)
+    if not n_servos:
+        assert arr_frames == []
+        return
+    got = _dronecan_decode(arr_frames).payload.commands
+    assert [x.actuator_id for x in got] == ids and all(x.command_type == 1 for x in got)
+    assert [x.command_value for x in got] == want_servo
+    for value, limit in zip(want_servo, limits, strict=True):
+        assert math.isfinite(value) and abs(value) <= limit
+
+
+def test_a_quadrotor_node_has_four_escs_and_no_servo() -> None:
+    layout = ActuatorLayout([8.54858] * 4)
+    node = _node(esc_indices=(0, 1, 2, 3), actuator_ids=(), layout=layout)
+    frames = node.physical_frames(np.array([0.0, 8.54858 / 2, 8.54858, 20.0]), np.zeros(0))
+    assert len(frames) == 1  # 4 × 14 bits = 7 bytes: one frame, no ArrayCommand
+    assert list(_dronecan_decode(frames).payload.cmd) == [0, 4096, 8191, 8191]
+    ch = node.silence_changes(0.6)
+    assert {(c.kind, c.index) for c in ch} == {("esc", i) for i in range(4)}
+    assert node.silent_mask(0.6) == 0b1111
+    rpm, cur, age, pos = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(0)
+    servo_age = node.status_into(
+        0.6, esc_rpm=rpm, esc_current_a=cur, esc_age_s=age, servo_position_rad=pos
+    )
+    assert math.isnan(servo_age) and np.isnan(rpm).all()
+    with pytest.raises(ValueError, match="4 distinct indices"):
+        _node(esc_indices=(0, 1, 2), actuator_ids=(), layout=layout)
+    with pytest.raises(ValueError, match="0 distinct ids"):
+        _node(esc_indices=(0, 1, 2, 3), actuator_ids=(1,), layout=layout)

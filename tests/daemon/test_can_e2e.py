@@ -101,8 +101,8 @@ def _check_bounds(f: CanFlight) -> None:
     assert (np.abs(flaps) <= LIMIT + 1e-9).all()
     cmds = read_commands(f.can_log)
     assert len(cmds) > 0
-    assert (cmds.fan_raw >= 0).all() and (cmds.fan_raw <= 8191).all()
-    assert np.isfinite(cmds.flap_rad).all() and (np.abs(cmds.flap_rad) <= LIMIT).all()
+    assert (cmds.motor_raw >= 0).all() and (cmds.motor_raw <= 8191).all()
+    assert np.isfinite(cmds.servo_rad).all() and (np.abs(cmds.servo_rad) <= LIMIT).all()
     r = f.log.records
     sent = r[r["sent"] == 1]
     assert (np.abs(sent["actuators"]) <= 1).all()
@@ -115,8 +115,8 @@ def _check_bounds(f: CanFlight) -> None:
     if len(cmds) < len(sent):
         assert "CAN bus lost" in f.stderr
         sent = sent[: len(cmds)]
-    assert cmds.fan_control == pytest.approx(sent["actuators"][:, :3], abs=2e-4)
-    assert cmds.flap_rad == pytest.approx(sent["actuators"][:, 8:14] * LIMIT, abs=2e-4)
+    assert cmds.motor_control == pytest.approx(sent["actuators"][:, :3], abs=2e-4)
+    assert cmds.servo_rad == pytest.approx(sent["actuators"][:, 8:14] * LIMIT, abs=2e-4)
 
 
 @pytest.fixture(scope="module")

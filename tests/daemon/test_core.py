@@ -67,7 +67,7 @@ def test_start_up_active_hold_failsafe_and_back(controller: Controller) -> None:
     # At hover on the set-point: the trim, and the effective reference is the requested one.
     np.testing.assert_allclose(d.row["u"], d.core.actuators.trim_u, atol=1e-9)
     np.testing.assert_array_equal(d.row["effective_reference"], d.row["reference"])
-    assert (r.command.fan_thrust_n > 0).all()
+    assert (r.command.motor_thrust_n > 0).all()
     # Stale state: HOLD on the predicted input, then FAILSAFE after hold_max_s (0.3 s).
     r = d.tick(age_s=0.05)
     assert r.mode is Mode.HOLD and r.command is not None

@@ -21,11 +21,12 @@ from daemon.memlink import MemoryLink
 from daemon.output import MavlinkOutput, Output
 from daemon.supervisor import Mode
 from daemon.ticklog import TICK_DTYPE
+from mpc.models.actuator_controls import ActuatorLayout
 from mpc.models.flying_platform import FlyingPlatform
 
 LIMIT = math.radians(12.0)
 COMMAND = ActuatorCommand(
-    np.array([0.0, 20.0, 40.0]), (np.array([-1.0, -0.5, 0.0, 0.5, 1.0, 0.25]) * LIMIT).reshape(3, 2)
+    np.array([0.0, 20.0, 40.0]), np.array([-1.0, -0.5, 0.0, 0.5, 1.0, 0.25]) * LIMIT
 )
 
 
@@ -80,23 +81,22 @@ def test_mavlink_failsafe_and_stop_send_nothing() -> None:
 def _can(**kw: object) -> CanBackend:
     return CanBackend(
         CanConfig(interface="virtual", **kw),  # type: ignore[arg-type]
-        max_thrust_n=40.0,
-        max_flap_rad=LIMIT,
-        failsafe_command=ActuatorCommand(np.full(3, 23.5), np.zeros((3, 2))),
+        layout=ActuatorLayout([40.0] * 3, [LIMIT] * 6),
+        failsafe_command=ActuatorCommand(np.full(3, 23.5), np.zeros(6)),
         start_s=0.0,
     )
 
 
 def test_can_frames_of_a_physical_command() -> None:
     be = _can()
-    frames = be.node.physical_frames(COMMAND.fan_thrust_n, COMMAND.flap_rad, max_thrust_n=40.0)
+    frames = be.node.physical_frames(COMMAND.motor_thrust_n, COMMAND.servo_rad)
     dec = TransferDecoder(SIGNATURES)
     transfers = [t for f in frames if (t := dec.feed(f.can_id, f.data, 0.0)) is not None]
     raw = RawCommand.decode(transfers[0].payload)
     arr = ArrayCommand.decode(transfers[1].payload)
     assert raw.cmd == (0, 4096, 8191)  # RawCommand is linear in thrust: 0 … 8191 for 0 … 40 N
     angles = [c.command_value for c in arr.commands]
-    assert angles == pytest.approx(COMMAND.flap_rad.reshape(-1), abs=2e-4)
+    assert angles == pytest.approx(COMMAND.servo_rad, abs=2e-4)
     assert max(abs(a) for a in angles) <= LIMIT
 
 
@@ -105,9 +105,9 @@ def test_can_failsafe_sequence_belongs_to_the_output() -> None:
     assert be.failsafe(0.0) == (None, False)  # not in FAILSAFE
     be.on_mode(Mode.FAILSAFE, 10.0)
     descent, _ = be.failsafe(10.1)
-    assert descent is not None and (descent.fan_thrust_n == 23.5).all()
+    assert descent is not None and (descent.motor_thrust_n == 23.5).all()
     stop, _ = be.failsafe(10.55)
-    assert stop is not None and (stop.fan_thrust_n == 0).all() and (stop.flap_rad == 0).all()
+    assert stop is not None and (stop.motor_thrust_n == 0).all() and (stop.servo_rad == 0).all()
     assert be.failsafe(10.7) == (None, False)  # then silence: the ESCs time out
     be.on_mode(Mode.ACTIVE, 11.0)
     assert be.failsafe_due(10.1) is None

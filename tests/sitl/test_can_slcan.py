@@ -32,12 +32,14 @@ from daemon.can.dsdl import (
     float16_value,
 )
 from daemon.config import CanConfig
+from mpc.models.actuator_controls import ActuatorLayout
 from sitl.can import transfers as dc
 from sitl.can.nodes import CanBusEmulator, CanSitlConfig
 from sitl.can.slcan import BusFrame, SlcanAdapter
 from sitl.link import LinkStats, PtyLink
 
 LIMIT = math.radians(12.0)
+LAYOUT = ActuatorLayout([40.0] * 3, [LIMIT] * 6)  # the Flying Platform
 
 
 def test_adapter_protocol() -> None:
@@ -60,6 +62,16 @@ def _emulator() -> CanBusEmulator:
     return CanBusEmulator(CanSitlConfig(), max_thrust_n=40.0, max_flap_rad=LIMIT)
 
 
+def test_the_flying_platforms_nodes_by_default() -> None:
+    for bus in (_emulator(), CanBusEmulator(CanSitlConfig(), layout=LAYOUT)):
+        assert bus.config.esc_node_ids == (20, 21, 22) and bus.config.esc_indices == (0, 1, 2)
+        assert bus.config.actuator_ids == (1, 2, 3, 4, 5, 6) and bus.config.servo_node_id == 30
+    with pytest.raises(ValueError, match="esc_indices: 4 distinct values"):
+        CanBusEmulator(CanSitlConfig(esc_indices=(0, 1, 2)), layout=ActuatorLayout([8.0] * 4))
+    with pytest.raises(ValueError, match="without a layout"):
+        CanBusEmulator(CanSitlConfig())
+
+
 def _frames_to_slcan(frames) -> bytes:  # type: ignore[no-untyped-def]
     return b"".join(
         f"T{f.can_id:08X}{len(f.data)}{f.data.hex().upper()}\r".encode() for f in frames
@@ -70,8 +82,8 @@ def test_nodes_follow_commands_and_time_out() -> None:
     bus = _emulator()
     bus.receive(b"S8\rO\r", 0.0)
     be = CanBackend(
-        CanConfig(interface="virtual"), max_thrust_n=40.0, max_flap_rad=LIMIT,
-        failsafe_command=zero_command(), start_s=0.0,
+        CanConfig(interface="virtual"), layout=LAYOUT, failsafe_command=zero_command(3, 6),
+        start_s=0.0,
     )  # fmt: skip
     controls = np.zeros(16)
     controls[:3] = (-1.0, 0.0, 1.0)
@@ -82,7 +94,7 @@ def test_nodes_follow_commands_and_time_out() -> None:
     assert bus.engaged and bus.engaged_s == 0.0
     fan, flap = bus.actuator_commands(0.1)
     assert fan == pytest.approx([0.0, 20.0 * 8192 / 8191 * 8191 / 8192, 40.0], abs=0.01)
-    assert flap.reshape(-1) == pytest.approx(np.array(controls[8:14]) * LIMIT, abs=2e-4)
+    assert flap == pytest.approx(np.array(controls[8:14]) * LIMIT, abs=2e-4)
     fan, flap = bus.actuator_commands(0.51)  # command timeout: motors stop, flaps to 0
     assert (fan == 0).all() and (flap == 0).all()
     assert bus.stats.esc_timeouts == 3 and bus.stats.servo_timeouts == 6
@@ -308,7 +320,7 @@ def test_daemon_reader_on_slcan_keeps_up_with_a_flood_while_ticking(tmp_path: Pa
     async def main() -> tuple[list[float], list[float], int]:
         be = CanBackend(
             CanConfig(interface="slcan", channel=str(tmp_path / "can")),
-            max_thrust_n=40.0, max_flap_rad=LIMIT, failsafe_command=zero_command(),
+            layout=LAYOUT, failsafe_command=zero_command(3, 6),
             start_s=time.monotonic(),
         )  # fmt: skip
         task = asyncio.create_task(be.maintain())
@@ -346,3 +358,80 @@ def test_daemon_reader_on_slcan_keeps_up_with_a_flood_while_ticking(tmp_path: Pa
     # Every frame decoded and every tick ran while they arrived (the lateness printed above is
     # a timing figure, not asserted on a shared machine).
     assert n == 2000 and len(busy) == 80 and len(idle) == 50
+
+
+def _status_kinds(data: bytes, t_s: float) -> list[tuple[int, int, object]]:
+    """(data type, source node, decoded message) of each transfer in slcan bytes to the host."""
+    dec = TransferDecoder(SIGNATURES)
+    decoders = {1034: EscStatus.decode, 1011: ActuatorStatus.decode, 341: NodeStatus.decode}
+    out = []
+    for line in data.split(b"\r"):
+        if line:
+            tr = dec.feed(int(line[1:9], 16), bytes.fromhex(line[10:].decode()), t_s)
+            if tr is not None:
+                out.append(
+                    (tr.data_type_id, tr.source_node_id, decoders[tr.data_type_id](tr.payload))
+                )
+    return out
+
+
+def test_six_esc_nodes_for_a_hexarotor() -> None:
+    """A hexarotor: ESC nodes 20–25 (indices 0–5), no servo node; a RawCommand alone is a
+    complete setpoint; status and timeouts per motor."""
+    top = 19.2343
+    layout = ActuatorLayout([top] * 6)
+    bus = CanBusEmulator(CanSitlConfig(), layout=layout)
+    assert bus.config.esc_node_ids == (20, 21, 22, 23, 24, 25)
+    assert bus.config.esc_indices == (0, 1, 2, 3, 4, 5) and bus.config.actuator_ids == ()
+    bus.receive(b"S8\rO\r", 0.0)
+    bus.pop_tx()
+    enc = TransferEncoder(source_node_id=100)
+    raw = RawCommand((0, 1638, 3276, 4915, 6553, 8191))
+    bus.receive(_frames_to_slcan(_daemon_frames(raw, enc)), 0.0)
+    assert bus.process(0.0, stop_at_complete_setpoint=True) and bus.engaged
+    motors, servos = bus.actuator_commands(0.1)
+    assert servos.shape == (0,)
+    np.testing.assert_allclose(motors, np.array(raw.cmd) / 8191 * top)
+    thrust = np.linspace(0.0, top, 6)
+    bus.emit(1.0, thrust, thrust)
+    got = _status_kinds(bus.pop_tx(), 1.0)
+    esc = [(src, m) for kind, src, m in got if kind == 1034]
+    assert [src for src, _ in esc] == [20, 21, 22, 23, 24, 25]
+    assert [m.esc_index for _, m in esc] == [0, 1, 2, 3, 4, 5]  # type: ignore[attr-defined]
+    assert [m.power_rating_pct for _, m in esc] == [0, 20, 40, 60, 80, 100]  # type: ignore[attr-defined]
+    assert not any(kind == 1011 for kind, _, _ in got)
+    assert sorted(src for kind, src, _ in got if kind == 341) == [20, 21, 22, 23, 24, 25]
+    motors, _ = bus.actuator_commands(0.51)  # command timeout: every motor stops
+    assert (motors == 0).all() and bus.stats.esc_timeouts == 6 and bus.stats.servo_timeouts == 0
+
+
+def test_the_daemons_quadrotor_node_drives_the_sitls_four_escs() -> None:
+    """The daemon's backend for a 4-rotor layout, frame for frame into the SITL's emulator:
+    one RawCommand, no ArrayCommand, each rotor its thrust; the SITL's status back into the
+    daemon's node."""
+    top = 8.54858
+    layout = ActuatorLayout([top] * 4)
+    be = CanBackend(
+        CanConfig(interface="virtual", esc_indices=(0, 1, 2, 3), actuator_ids=()),
+        layout=layout, failsafe_command=zero_command(4, 0), start_s=0.0,
+    )  # fmt: skip
+    bus = CanBusEmulator(CanSitlConfig(), layout=layout)
+    bus.receive(b"S8\rO\r", 0.0)
+    bus.pop_tx()
+    thrust = np.array([1.0, 2.0, 4.0, top])
+    frames = be.node.physical_frames(thrust, np.zeros(0))
+    assert {(f.can_id >> 8) & 0xFFFF for f in frames} == {1030}
+    bus.receive(_frames_to_slcan(frames), 0.0)
+    assert bus.process(0.0, stop_at_complete_setpoint=True)
+    assert bus.stats.raw_commands == 1 and bus.stats.array_commands == 0
+    motors, servos = bus.actuator_commands(0.01)
+    np.testing.assert_allclose(motors, thrust, atol=top / 8191)
+    assert servos.shape == (0,)
+    bus.emit(0.02, motors, motors)
+    for line in bus.pop_tx().split(b"\r"):
+        if line:
+            be.node.on_frame(int(line[1:9], 16), bytes.fromhex(line[10:].decode()), 0.02)
+    assert sorted(be.node.esc_status) == [0, 1, 2, 3] and be.node.silent_mask(0.03) == 0
+    assert sorted(be.node.nodes_seen) == [20, 21, 22, 23]
+    rpm = [be.node.esc_status[i].message.rpm for i in range(4)]  # type: ignore[union-attr]
+    assert rpm == sorted(rpm) and rpm[3] == 30000  # rpm ∝ √thrust, full at the top
