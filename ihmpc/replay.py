@@ -293,30 +293,29 @@ def replay(
     index = np.arange(len(ticks))
     mine_out, mine_rows = _output_ticks(ticks, n_in)
     can_cmp: CanComparison | None = None
-    p = controller.model.params
-    # The candump comparison decodes the Flying Platform's fans and flaps only (for now).
-    can_comparable = n_in == 9 and hasattr(p, "max_fan_thrust_n")
 
     def compare_can(
         mine: npt.NDArray[np.int64], can_log: Path, theirs: npt.NDArray[np.int64], cfg_: Path
     ) -> CanComparison:
+        amap = actuators.map
         return compare_commands(
             controls=controls, mine=mine, can_log=can_log, theirs=theirs, config=cfg_,
-            max_fan_thrust_n=float(p.max_fan_thrust_n), max_flap_rad=float(p.flap_limit_rad),
-            tolerance_quanta=can_tolerance,
+            max_fan_thrust_n=float(amap.max_thrust_n),
+            max_flap_rad=float(amap.max_flap_rad) if amap.n_servos else 0.0,
+            tolerance_quanta=can_tolerance, layout=amap.layout,
         )  # fmt: skip
 
     if against is None:
         reference, ref_index = ticks.u[:, :n_in], index
         length_difference = 0
         can_log = can_log_of(log)
-        if can_log is not None and can_comparable:
+        if can_log is not None:
             can_cmp = compare_can(mine_out, can_log, mine_rows, cfg)
     else:
         other_cfg = config or default_config(against)
         other = recorded_ticks(against, other_cfg)
         can_log = can_log_of(against)
-        if can_log is not None and can_comparable:
+        if can_log is not None:
             theirs_out, theirs_rows = _output_ticks(other, n_in)
             m = min(len(mine_out), len(theirs_out))
             can_cmp = compare_can(mine_out[:m], can_log, theirs_rows[:m], other_cfg)

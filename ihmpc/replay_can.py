@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from mpc.models.actuator_controls import ActuatorLayout
+
 from .flightlog import find_one
 
 FloatArray = npt.NDArray[np.float64]
@@ -113,20 +115,21 @@ def can_log_of(log: Path) -> Path | None:
 
 
 def _expected_can(
-    controls: FloatArray, max_flap_rad: float
+    controls: FloatArray, layout: ActuatorLayout
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
-    """RawCommand values (n, 3) and flap angles (n, 6) the CAN node makes of the controls."""
-    from daemon.can.node import fan_raw_command, flap_position
+    """RawCommand values (n, M) and servo angles (n, S) the CAN node makes of the controls."""
+    from daemon.can.node import command_values
 
     n = len(controls)
-    fans = np.zeros((n, 3), dtype=np.int64)
-    flaps = np.full((n, 6), np.nan)
+    fans = np.zeros((n, layout.n_motors), dtype=np.int64)
+    flaps = np.full((n, layout.n_servos), np.nan)
     for k in range(n):
         c = controls[k]
         if not np.isfinite(c).all():
             continue
-        fans[k] = [fan_raw_command(float(c[i])) for i in range(3)]
-        flaps[k] = [flap_position(float(c[8 + j]) * max_flap_rad, max_flap_rad) for j in range(6)]
+        motors, servos = command_values(c, layout)
+        fans[k] = motors
+        flaps[k] = servos
     return fans, flaps
 
 
@@ -140,6 +143,7 @@ def compare_commands(
     max_fan_thrust_n: float,
     max_flap_rad: float,
     tolerance_quanta: float,
+    layout: ActuatorLayout | None = None,
 ) -> CanComparison:
     """Compare the replayed commands of records ``mine`` with rows ``theirs`` of ``can_log``.
 
@@ -156,31 +160,37 @@ def compare_commands(
     have = theirs < len(cmds)
     # The log's last command cut between its frames (the bus or the process went away in the
     # middle of the tick's transfers: its servo angles are missing) is not a deviation.
-    if len(cmds) and cmds.flap_rad.shape[1] and np.isnan(cmds.flap_rad[-1]).all():
+    if len(cmds) and cmds.servo_rad.shape[1] and np.isnan(cmds.servo_rad[-1]).all():
         have &= theirs != len(cmds) - 1
     mine, theirs = mine[have], theirs[have]
-    fans, flaps = _expected_can(controls[mine], max_flap_rad)
-    rec_fans = cmds.fan_raw[theirs]
-    rec_flaps = cmds.flap_rad[theirs]
+    if layout is None:  # the Flying Platform's 3 fans and 6 flaps
+        layout = ActuatorLayout(np.full(3, max_fan_thrust_n), np.full(6, max_flap_rad))
+    fans, flaps = _expected_can(controls[mine], layout)
+    rec_fans = cmds.motor_raw[theirs]
+    rec_flaps = cmds.servo_rad[theirs]
     fan_dev = np.abs(fans - rec_fans)
     flap_dev = np.abs(flaps - rec_flaps)
     flap_dev[~np.isfinite(flap_dev)] = math.inf  # a flap missing from the log
-    fq = flap_quantum_rad(max_flap_rad)
+    fq = flap_quantum_rad(max_flap_rad) if layout.n_servos else 0.0
     over = (fan_dev.max(axis=1, initial=0) > tolerance_quanta) | (
         flap_dev.max(axis=1, initial=0.0) > tolerance_quanta * fq * (1 + 1e-9)
     )
     n = len(mine)
     if n:
         kf, jf = np.unravel_index(int(np.argmax(fan_dev)), fan_dev.shape)
-        kl, jl = np.unravel_index(int(np.argmax(flap_dev)), flap_dev.shape)
         fan_part = (
             int(fan_dev[kf, jf]), int(mine[kf]), f"fan {jf + 1}",
             (int(fans[kf, jf]), int(rec_fans[kf, jf])),
         )  # fmt: skip
-        flap_part = (
-            float(flap_dev[kl, jl]), int(mine[kl]), FLAP_NAMES[jl],
-            (float(flaps[kl, jl]), float(rec_flaps[kl, jl])),
-        )  # fmt: skip
+        if layout.n_servos:
+            kl, jl = np.unravel_index(int(np.argmax(flap_dev)), flap_dev.shape)
+            name = FLAP_NAMES[jl] if layout.n_servos == 6 else f"servo {jl + 1}"
+            flap_part = (
+                float(flap_dev[kl, jl]), int(mine[kl]), name,
+                (float(flaps[kl, jl]), float(rec_flaps[kl, jl])),
+            )  # fmt: skip
+        else:
+            flap_part = (0.0, -1, "", (math.nan, math.nan))
     else:
         fan_part = (0, -1, "", (0, 0))
         flap_part = (0.0, -1, "", (math.nan, math.nan))
