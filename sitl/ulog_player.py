@@ -53,6 +53,14 @@ from sitl.link import LinkStats, uarts
 from sitl.modes import FlightMode
 from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer
 from sitl.px4 import RESULT_DENIED, Px4Emulator
+from sitl.sim import (
+    COMPANION_COMPONENT_ID,
+    GCS_COMPONENT_ID,
+    GCS_SYSTEM_ID,
+    POSITION_TYPE_MASK,
+    PX4_COMPONENT_ID,
+    PX4_SYSTEM_ID,
+)
 from sitl.telemetry import autopilot_version
 from sitl.ulog_flight import Flight, load_flight, px4_custom_mode
 
@@ -60,13 +68,7 @@ logger = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-PX4_SYSTEM_ID = 1
-PX4_COMPONENT_ID = 1
-COMPANION_COMPONENT_ID = 191
-GCS_SYSTEM_ID = 255
-GCS_COMPONENT_ID = 190
 HEARTBEAT_PERIOD_S = 1.0
-POSITION_TYPE_MASK = 0b0000_1001_1111_1000  # position + yaw; ignore velocity, accel, yaw rate
 #: Commands a log cannot obey: they would change the flight that was flown.
 _DENIED_COMMANDS = frozenset(
     int(getattr(mavlink2, name))
