@@ -201,6 +201,7 @@ class Daemon:
             on_beacon=ticker.beacon if isinstance(ticker, LockstepTicker) else None,
             on_state_wall=self._note_state_wall,
             extra_params=None if self.rotors is None else geometry_wanted(len(self.rotors)),
+            on_extra_params=None if self.rotors is None else self._on_autopilot_geometry,
         )
         self.supervisor = Supervisor.from_config(cfg.supervisor)
         self.core = ControlCore(
@@ -342,16 +343,22 @@ class Daemon:
             hold_max_s=self.cfg.supervisor.hold_max_s,
             autopilot_system_id=self.cfg.mavlink.autopilot_system_id,
         )
-        if self.rotors is not None:
-            geometry = px4_params.check_geometry(values, self.rotors)
-            findings += geometry
-            blocking = [f for f in geometry if f.blocking]
-            self.core.inhibited = (
-                None if not blocking else "rotor geometry: " + "; ".join(f.short for f in blocking)
-            )
-            if not blocking and not any(f.param == "CA_ROTOR_COUNT" for f in geometry):
-                logger.info("autopilot rotor geometry matches the configuration's")
         for f in findings:
+            logger.log(logging.ERROR if f.blocking else logging.WARNING, "%s", f.text)
+            self.mavlink.send_statustext(2 if f.blocking else 4, "ihmpcd: " + f.short)
+
+    def _on_autopilot_geometry(self, values: dict[str, float | int], missing: list[str]) -> None:
+        """A multirotor's CA_ROTOR_* read (first, before the other parameters): the daemon flies
+        only when they agree with the configuration (``ControlCore.inhibited``)."""
+        assert self.rotors is not None
+        geometry = px4_params.check_geometry(values, self.rotors)
+        blocking = [f for f in geometry if f.blocking]
+        self.core.inhibited = (
+            None if not blocking else "rotor geometry: " + "; ".join(f.short for f in blocking)
+        )
+        if not geometry:
+            logger.info("autopilot rotor geometry matches the configuration's")
+        for f in geometry:
             logger.log(logging.ERROR if f.blocking else logging.WARNING, "%s", f.text)
             self.mavlink.send_statustext(2 if f.blocking else 4, "ihmpcd: " + f.short)
 

@@ -205,7 +205,10 @@ class MavlinkRole:
         beacon in a period without a state, :class:`daemon.scheduler.LockstepTicker`).
     extra_params : dict, optional
         Parameters to read besides :data:`daemon.px4_params.WANTED` (name → MAVLink type; a
-        multirotor's :func:`daemon.px4_params.geometry_wanted`).
+        multirotor's :func:`daemon.px4_params.geometry_wanted`), before them.
+    on_extra_params : callable, optional
+        ``on_extra_params(values, missing)`` once the extra parameters are read (or have not
+        answered after the retries), before the others are asked for.
     on_state_wall : callable, optional
         ``on_state_wall(t_read_s)`` before ``on_state``: the transport's read time of the new
         state (with ``sim_clock``, the wall time the latency is measured from).
@@ -235,6 +238,7 @@ class MavlinkRole:
         on_beacon: Callable[[float], None] | None = None,
         on_state_wall: Callable[[float], None] | None = None,
         extra_params: dict[str, int] | None = None,
+        on_extra_params: ParamsCallback | None = None,
     ) -> None:
         if not link_timeout_s > 0.0:
             raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
@@ -289,7 +293,12 @@ class MavlinkRole:
         self._params_wanted = asyncio.Event()
         self._params_read = asyncio.Event()
         self.params = ParamReader({**WANTED, **(extra_params or {})})
+        # Read in two phases: the extra (a multirotor's geometry, which the daemon waits for
+        # before it flies) first, so that an unanswered safety parameter cannot delay it.
+        self._phases = [list(extra_params or {}), list(WANTED)]
+        self._phase: list[str] = []
         self._on_params = on_params
+        self._on_extra_params = on_extra_params
         self._pending: dict[int, asyncio.Future[int]] = {}
         self.stream_results: dict[int, CommandResult] = {}
         self.rtt_s = math.nan
@@ -420,7 +429,7 @@ class MavlinkRole:
 
     def _on_param_value(self, m: Any) -> None:
         wanted = self.params.on_param_value(m.param_id, m.param_value, m.param_type)
-        if wanted and not self.params.missing():
+        if wanted and not self._missing(self._phase):
             self._params_read.set()
 
     def _on_timesync(self, m: Any) -> None:
@@ -587,28 +596,43 @@ class MavlinkRole:
                     )
 
     async def params_loop(self) -> None:
-        """PARAM_REQUEST_READ of :data:`daemon.px4_params.WANTED` on link-up and after a reboot,
-        each unanswered name re-asked ``command_retries`` times, then ``on_params``."""
+        """PARAM_REQUEST_READ of the extra parameters, then of :data:`daemon.px4_params.WANTED`,
+        on link-up and after a reboot; each unanswered name re-asked ``command_retries`` times;
+        ``on_extra_params`` after the first phase, ``on_params`` with everything at the end."""
         if self._on_params is None:
             return
         while True:
             await self._params_wanted.wait()
             self._params_wanted.clear()
             self.params.reset()
-            self._params_read.clear()
-            for _ in range(self.config.command_retries + 1):
-                for name in self.params.missing():
-                    self.send(
-                        self.codec.mav.param_request_read_encode(*self.autopilot, name.encode(), -1)
-                    )
-                try:
-                    async with asyncio.timeout(self.config.command_timeout_s):
-                        await self._params_read.wait()
-                except TimeoutError:
-                    pass
-                if not self.params.missing():
-                    break
+            for phase in self._phases:
+                if not phase:
+                    continue
+                self._phase = phase
+                await self._read(phase)
+                if phase is self._phases[0] and self._on_extra_params is not None:
+                    self._on_extra_params(dict(self.params.values), self._missing(phase))
             self._on_params(dict(self.params.values), self.params.missing())
+
+    def _missing(self, names: list[str]) -> list[str]:
+        values = self.params.values
+        return [n for n in names if n not in values]
+
+    async def _read(self, names: list[str]) -> None:
+        """Ask for ``names`` until all answered or the retries are spent."""
+        self._params_read.clear()
+        for _ in range(self.config.command_retries + 1):
+            for name in self._missing(names):
+                self.send(
+                    self.codec.mav.param_request_read_encode(*self.autopilot, name.encode(), -1)
+                )
+            try:
+                async with asyncio.timeout(self.config.command_timeout_s):
+                    await self._params_read.wait()
+            except TimeoutError:
+                pass
+            if not self._missing(names):
+                return
 
     async def timesync_loop(self) -> None:
         """A TIMESYNC request every ``timesync_period_s`` while the device is open."""

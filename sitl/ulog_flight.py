@@ -200,6 +200,7 @@ class Flight:
     setpoints_filled: int = 0  # set-point components taken from the fallback
     gap_threshold_s: float = 0.05
     hold_age_max_us: dict[str, int] = field(default_factory=dict)  # topic → oldest held sample
+    parameters: dict[str, int | float] = field(default_factory=dict)  # the PX4's, at log start
 
     def __post_init__(self) -> None:
         _check_flight(self)
@@ -324,6 +325,10 @@ def load_flight(
         setpoints_filled=setpoints.filled,
         gap_threshold_s=gap_threshold_s,
         hold_age_max_us=state.hold_age_max_us,
+        parameters={
+            str(k): v if isinstance(v, int) else float(v)
+            for k, v in ulog.initial_parameters.items()
+        },
     )
 
 

@@ -28,7 +28,8 @@ far from the estimator's origin lies inside the companion's set-point box; a tra
 not change the dynamics). What the companion sends is answered as the SITL's PX4 does
 (:class:`sitl.px4.Px4Emulator`: parameters, stream requests, TIMESYNC, the lockstep handshake),
 except that commands which would change the flight (mode, arming, navigation) are denied: a log
-cannot be flown differently.
+cannot be flown differently. The parameters served are the flight's own (the log's, at its start;
+a PX4 ≥ 1.14 log has its ``CA_ROTOR*``, which the daemon checks), else the SITL's PX4 table.
 
 Logs (``--log-dir``): ``ulog_replay.csv``, one row per period (what was sent, the companion's
 last controls); ``ulog_events.csv`` (gaps, resets, modes, set-points); ``ulog_flight.txt`` (the
@@ -51,7 +52,7 @@ from sitl.codec import MavlinkCodec
 from sitl.config import SitlConfig
 from sitl.link import LinkStats, uarts
 from sitl.modes import FlightMode
-from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer
+from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer, ParamSpec, ParamType
 from sitl.px4 import RESULT_DENIED, Px4Emulator
 from sitl.sim import (
     COMPANION_COMPONENT_ID,
@@ -250,13 +251,7 @@ class LogPlayer:
             hold_position_ned_m=first.position_ned_m[0].copy(),
             system_id=PX4_SYSTEM_ID,
             component_id=PX4_COMPONENT_ID,
-            params=ParamServer.from_px4_config(
-                config.px4,
-                link=config.link,
-                system_id=PX4_SYSTEM_ID,
-                component_id=PX4_COMPONENT_ID,
-                frame_bytes=PARAM_VALUE_FRAME_BYTES + (13 if signing_key is not None else 0),
-            ),
+            params=self._params(flight, config, signing_key is not None),
         )
         self.codec = MavlinkCodec(PX4_SYSTEM_ID, PX4_COMPONENT_ID, signing_key=signing_key)
         self.gcs_codec = MavlinkCodec(
@@ -294,6 +289,35 @@ class LogPlayer:
             self._events.write("t_s,log_time_us,name,detail\n")
         self._emit(0)
         self.log_row()
+
+    @staticmethod
+    def _params(flight: Flight, config: SitlConfig, signed: bool) -> ParamServer:
+        """The flight's own PX4 parameters (the log's, at its start), or, in a log without any,
+        the SITL's PX4 table: a companion reads what the flown autopilot had."""
+        frame_bytes = PARAM_VALUE_FRAME_BYTES + (13 if signed else 0)
+        if not flight.parameters:
+            return ParamServer.from_px4_config(
+                config.px4,
+                link=config.link,
+                system_id=PX4_SYSTEM_ID,
+                component_id=PX4_COMPONENT_ID,
+                frame_bytes=frame_bytes,
+            )
+        specs = [
+            ParamSpec(
+                name,
+                ParamType.INT32 if isinstance(value, int) else ParamType.REAL32,
+                value,
+                "from the flight log",
+            )
+            for name, value in flight.parameters.items()
+        ]
+        return ParamServer(
+            specs,
+            system_id=PX4_SYSTEM_ID,
+            component_id=PX4_COMPONENT_ID,
+            frame_bytes=frame_bytes,
+        )
 
     # ------------------------------------------------------------------ time
     @property

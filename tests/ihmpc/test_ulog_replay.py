@@ -150,3 +150,35 @@ def test_the_report_of_a_folder_that_is_not_a_replay_is_refused(tmp_path: Path) 
 
     with pytest.raises(UlogReportError, match="not a replay"):
         report(tmp_path)
+
+
+def _with_parameters(tmp_path: Path, params: dict[str, int | float]) -> Path:
+    ulog = ULog(str(CUT))
+    ulog._initial_parameters = dict(params)
+    path = tmp_path / "with-parameters.ulg"
+    ulog.write_ulog(str(path))
+    return path
+
+
+def test_the_flights_own_parameters_are_served_and_its_geometry_checked(tmp_path: Path) -> None:
+    """The player answers with the log's parameters; a PX4 >= 1.14 log of an x500 carries its
+    CA_ROTOR_*, which ihmpcd with the x500 file checks before flying."""
+    from configs.vehicle import load_model
+
+    x500 = Path(__file__).resolve().parents[2] / "configs" / "x500.toml"
+    geometry = {
+        k: int(v) if k == "CA_ROTOR_COUNT" else float(v)
+        for k, v in load_model(x500).px4_geometry_params().items()
+    }
+    safety = {"COM_OF_LOSS_T": 0.25, "COM_OBL_ACT": 0, "COM_OBL_RC_ACT": 0, "MAV_SYS_ID": 1}
+    log = _with_parameters(tmp_path, {**geometry, **safety})
+    ok = _replay(log, tmp_path / "ok", "--config", str(x500))
+    assert ok["ticks_by_mode"]["ACTIVE"] == ok["ticks"] - 1  # flies from the first state on
+    daemon_log = (tmp_path / "ok" / "ihmpcd.log").read_text()
+    assert "rotor geometry matches" in daemon_log and "COM_OF_LOSS_T 0.25" in daemon_log
+    assert "COM_OF_LOSS_T = " not in daemon_log  # 0.25 s <= hold_max_s: no warning
+    # The same log with rotor 3 (index 2) 5 cm off: the daemon refuses, naming it.
+    log = _with_parameters(tmp_path, {**geometry, "CA_ROTOR2_PX": 0.124})
+    refused = _replay(log, tmp_path / "refused", "--config", str(x500))
+    assert refused["ticks_by_mode"]["ACTIVE"] == 0
+    assert "CA_ROTOR2_PX" in (tmp_path / "refused" / "ihmpcd.log").read_text()
