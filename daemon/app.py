@@ -66,9 +66,15 @@ def rotor_geometry(model: Any) -> list[RotorGeometry] | None:
     km = getattr(model, "moment_ratios_m", None)
     if positions is None or km is None:
         return None
+    axes = getattr(model, "rotor_axes_frd", None)
+    axes = [(0.0, 0.0, -1.0)] * len(positions) if axes is None else axes
     return [
-        RotorGeometry((float(p[0]), float(p[1]), float(p[2])), float(k))
-        for p, k in zip(positions, km, strict=True)
+        RotorGeometry(
+            (float(p[0]), float(p[1]), float(p[2])),
+            float(k),
+            (float(a[0]), float(a[1]), float(a[2])),
+        )
+        for p, k, a in zip(positions, km, axes, strict=True)
     ]
 
 
@@ -202,6 +208,7 @@ class Daemon:
             on_state_wall=self._note_state_wall,
             extra_params=None if self.rotors is None else geometry_wanted(len(self.rotors)),
             on_extra_params=None if self.rotors is None else self._on_autopilot_geometry,
+            on_params_wanted=None if self.rotors is None else self._geometry_unknown,
         )
         self.supervisor = Supervisor.from_config(cfg.supervisor)
         self.core = ControlCore(
@@ -211,8 +218,7 @@ class Daemon:
             plausibility=Plausibility.from_config(cfg.supervisor),
             reference=cfg.reference,
         )
-        if self.rotors is not None:  # not before the autopilot's geometry has been compared
-            self.core.inhibited = "waiting for the autopilot's rotor geometry (CA_ROTOR_*)"
+        self._geometry_unknown()
         self.can: CanBackend | None = None
         self.output: Output
         if cfg.output.backend == "can":
@@ -347,11 +353,24 @@ class Daemon:
             logger.log(logging.ERROR if f.blocking else logging.WARNING, "%s", f.text)
             self.mavlink.send_statustext(2 if f.blocking else 4, "ihmpcd: " + f.short)
 
+    def _geometry_unknown(self) -> None:
+        """A multirotor does not fly before the autopilot's geometry has been compared: at
+        start, and again whenever the parameters are read anew (the link came back or the
+        autopilot rebooted: it may be another vehicle)."""
+        if self.rotors is not None:
+            self.core.inhibited = "waiting for the autopilot's rotor geometry (CA_ROTOR_*)"
+
     def _on_autopilot_geometry(self, values: dict[str, float | int], missing: list[str]) -> None:
         """A multirotor's CA_ROTOR_* read (first, before the other parameters): the daemon flies
         only when they agree with the configuration (``ControlCore.inhibited``)."""
         assert self.rotors is not None
-        geometry = px4_params.check_geometry(values, self.rotors)
+        mc = self.cfg.mavlink
+        geometry = px4_params.check_geometry(
+            values,
+            self.rotors,
+            position_tolerance_m=mc.geometry_position_tolerance_m,
+            km_tolerance=mc.geometry_km_tolerance,
+        )
         blocking = [f for f in geometry if f.blocking]
         self.core.inhibited = (
             None if not blocking else "rotor geometry: " + "; ".join(f.short for f in blocking)

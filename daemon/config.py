@@ -141,6 +141,12 @@ class MavlinkConfig:
         "[[sysid, compid], …] whose set-points are taken (compid 0: any); [] = the GCS"
         " 255/190 and the autopilot",
     )
+    geometry_position_tolerance_m: float = field(
+        0.01, number(0.0, 1.0), "a multirotor's CA_ROTORi_PX/PY/PZ vs the config: refuse beyond, m"
+    )
+    geometry_km_tolerance: float = field(
+        0.002, number(0.0, 1.0), "CA_ROTORi_KM vs the config's km_m: refuse beyond, m"
+    )
 
     def accept_unsigned_ids(self) -> frozenset[int]:
         """``accept_unsigned`` as message ids."""

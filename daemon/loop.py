@@ -155,6 +155,8 @@ class ControlLoop:
                 self.tick_errors += 1
                 if self.tick_errors <= 10 or self.tick_errors % 1000 == 0:
                     logger.exception("tick %d failed (%d so far)", timing.index, self.tick_errors)
+                if self._lockstep_ack is not None:  # the simulator must not wait on a failed tick
+                    self._lockstep_ack(timing.index, timing.start_s)
 
     def _tick(self, timing: TickTiming) -> None:
         now = timing.start_s

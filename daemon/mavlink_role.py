@@ -209,6 +209,8 @@ class MavlinkRole:
     on_extra_params : callable, optional
         ``on_extra_params(values, missing)`` once the extra parameters are read (or have not
         answered after the retries), before the others are asked for.
+    on_params_wanted : callable, optional
+        ``on_params_wanted()`` when a read starts (link-up, a reboot).
     on_state_wall : callable, optional
         ``on_state_wall(t_read_s)`` before ``on_state``: the transport's read time of the new
         state (with ``sim_clock``, the wall time the latency is measured from).
@@ -239,6 +241,7 @@ class MavlinkRole:
         on_state_wall: Callable[[float], None] | None = None,
         extra_params: dict[str, int] | None = None,
         on_extra_params: ParamsCallback | None = None,
+        on_params_wanted: Callable[[], None] | None = None,
     ) -> None:
         if not link_timeout_s > 0.0:
             raise ValueError(f"link_timeout_s must be > 0, not {link_timeout_s}")
@@ -299,6 +302,7 @@ class MavlinkRole:
         self._phase: list[str] = []
         self._on_params = on_params
         self._on_extra_params = on_extra_params
+        self._on_params_wanted = on_params_wanted
         self._pending: dict[int, asyncio.Future[int]] = {}
         self.stream_results: dict[int, CommandResult] = {}
         self.rtt_s = math.nan
@@ -605,6 +609,8 @@ class MavlinkRole:
             await self._params_wanted.wait()
             self._params_wanted.clear()
             self.params.reset()
+            if self._on_params_wanted is not None:
+                self._on_params_wanted()
             for phase in self._phases:
                 if not phase:
                     continue

@@ -64,8 +64,10 @@ class Finding:
     """The daemon must not fly (a geometry that disagrees)."""
 
 
-GEOMETRY_FIELDS = ("PX", "PY", "PZ", "KM")
-"""Per rotor: position in body FRD (x, y, z), m, and the moment coefficient."""
+GEOMETRY_FIELDS = ("PX", "PY", "PZ", "KM", "AX", "AY", "AZ")
+"""Per rotor: position in body FRD (x, y, z), m, the moment coefficient and the thrust axis."""
+AXIS_TOLERANCE = 0.02
+"""Rotor axis (unit vector) component disagreement tolerated (≈ 1.1°)."""
 
 
 def geometry_wanted(n_rotors: int) -> dict[str, int]:
@@ -163,6 +165,8 @@ class RotorGeometry:
 
     position_frd_m: tuple[float, float, float]
     km: float
+    axis_frd: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    """Unit thrust direction in FRD (PX4's ``CA_ROTORi_AX/AY/AZ``; default: up)."""
 
 
 POSITION_TOLERANCE_M = 0.01
@@ -187,6 +191,16 @@ def check_geometry(
     or a moment coefficient (sign included) off by more than ``km_tolerance``.
     """
     count = values.get("CA_ROTOR_COUNT")
+    if count is None and any(k.startswith("CA_ROTOR") for k in values):
+        return [
+            Finding(
+                "CA_ROTOR_COUNT",
+                "PX4 answered CA_ROTORi_* but not CA_ROTOR_COUNT: the geometry cannot be"
+                " checked; refusing to fly",
+                "CA_ROTOR_COUNT unreadable",
+                blocking=True,
+            )
+        ]
     if count is None:
         return [
             Finding(
@@ -208,12 +222,19 @@ def check_geometry(
         ]
     out: list[Finding] = []
     for i, rotor in enumerate(rotors):
-        expected = (*rotor.position_frd_m, rotor.km)
+        expected = (*rotor.position_frd_m, rotor.km, *rotor.axis_frd)
         for field_name, want in zip(GEOMETRY_FIELDS, expected, strict=True):
             name = f"CA_ROTOR{i}_{field_name}"
             got = values.get(name)
-            tol = km_tolerance if field_name == "KM" else position_tolerance_m
-            unit = "" if field_name == "KM" else " m"
+            if field_name[0] == "A" and got is None and f"CA_ROTOR{i}_PX" in values:
+                got = (0.0, 0.0, -1.0)["XYZ".index(field_name[1])]  # PX4's default axis
+            if field_name == "KM":
+                tol = km_tolerance
+            elif field_name[0] == "A":
+                tol = AXIS_TOLERANCE
+            else:
+                tol = position_tolerance_m
+            unit = " m" if field_name[0] == "P" else ""
             if got is None or not math.isfinite(float(got)):
                 what = "no answer" if got is None else f"{got}"
                 out.append(

@@ -497,18 +497,20 @@ class StateEstimator:
         # The clock rules; the first test is the common case.
         d_ap_us = state.time_boot_us - self._base_us
         d_rx_s = t_rx_s - self._base_rx_s
+        new_base = False
         if self.lockstep and self._base_us >= 0 and d_ap_us >= 0:
             self.repeats += d_ap_us == 0  # lockstep: the clocks are decoupled, repeats are
-        elif not (self._base_us >= 0 and _consistent(d_ap_us, d_rx_s)) and not self._new_base(
-            state.time_boot_us, t_rx_s, d_ap_us, d_rx_s
-        ):
-            return None
+        elif not (self._base_us >= 0 and _consistent(d_ap_us, d_rx_s)):
+            if not self._new_base(state.time_boot_us, t_rx_s, d_ap_us, d_rx_s):
+                return None
+            new_base = True
         self._base_us = state.time_boot_us
         self._base_rx_s = t_rx_s
         self._heartbeat_gap = False
         self._chain_len = 0
         last = self.latest
-        if last is not None and state.reset_counter != last.reset_counter >= 0:
+        # A new time base (a reboot, a clock jump) restarts the counter too: not a reset.
+        if not new_base and last is not None and state.reset_counter != last.reset_counter >= 0:
             self.resets += 1
             self.pending_reset = EstimatorReset(
                 t_rx_s,

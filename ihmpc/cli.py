@@ -128,13 +128,17 @@ def _bench(args: argparse.Namespace) -> int:
         if v is not None
     }
     config = dataclasses.replace(config, **overrides)
-    backend, results = run_mpc_bench(
-        config=config,
-        vehicle=args.config,
-        hover_ticks=args.hover_ticks,
-        repeats=args.repeats,
-        goto_hold_ticks=args.goto_hold_ticks,
-    )
+    try:
+        backend, results = run_mpc_bench(
+            config=config,
+            vehicle=args.config,
+            hover_ticks=args.hover_ticks,
+            repeats=args.repeats,
+            goto_hold_ticks=args.goto_hold_ticks,
+        )
+    except ConfigError as exc:  # the [vehicle] table (its rotors) read by the bench itself
+        print(f"ihmpc bench: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     if args.json:
         out = {"backend": backend, **{name: r.summary() for name, r in results.items()}}
         print(json.dumps(out))
@@ -249,7 +253,7 @@ def _fly_ulog(args: argparse.Namespace, ulog: Path, *, lockstep: bool) -> int:
     from configs.files import vehicle_config_path
 
     from .fly import FlightError, FlightSpec, check_spec, fly
-    from .ulog_report import format_report, report
+    from .ulog_report import UlogReportError, format_report, report
 
     if getattr(args, "plot", None) is not None:
         raise _UsageError("--plot: not for a replayed log (plot the exported ULog instead)")
@@ -284,7 +288,11 @@ def _fly_ulog(args: argparse.Namespace, ulog: Path, *, lockstep: bool) -> int:
         except FlightError as exc:
             print(f"{command}: {exc}", file=sys.stderr)
             return 1
-        r = report(log_dir)
+        try:
+            r = report(log_dir)
+        except (UlogReportError, OSError, ValueError) as exc:
+            print(f"{command}: no report: {exc} (logs in {log_dir})", file=sys.stderr)
+            return 1
         out = sys.stderr if args.json == "-" else sys.stdout
         print(format_report(r), file=out)
         if args.json is not None:

@@ -408,7 +408,16 @@ def check_spec(spec: FlightSpec) -> float:
         raise FlightError(f"duration {duration!r} s: must be > 0")
     try:
         cfg = load_config(spec.config)
-        parse_vehicle({"vehicle": cfg.vehicle, "controller": cfg.controller}, source=cfg.path)
+        params, _ = parse_vehicle(
+            {"vehicle": cfg.vehicle, "controller": cfg.controller}, source=cfg.path
+        )
+        if spec.output == "can":  # [can] against the vehicle's motors and servos, named by file
+            from configs.vehicle import build_model
+            from daemon.actuators import ActuatorMap
+            from daemon.can.backend import check_can_layout
+
+            layout = ActuatorMap.for_model(build_model(params)).layout
+            check_can_layout(cfg.can, layout, source=str(cfg.path))
     except ValueError as exc:  # daemon.errors.ConfigError, configs.schema.ConfigError
         raise FlightError(str(exc)) from None
     return duration

@@ -285,9 +285,10 @@ def _replay_main(args: argparse.Namespace) -> int:
     if not _log_dir_ok(args):
         return EXIT_USAGE
     shift = (0.0, 0.0, 0.0)
-    if args.ulog_origin == "first":
-        p0 = flight.position_ned_m[0]
-        shift = (-float(p0[0]), -float(p0[1]), 0.0) if np.isfinite(p0[:2]).all() else shift
+    finite = np.flatnonzero(np.isfinite(flight.position_ned_m[:, :2]).all(axis=1))
+    if args.ulog_origin == "first" and finite.size:  # the first state with a position
+        p0 = flight.position_ned_m[finite[0]]
+        shift = (-float(p0[0]), -float(p0[1]), 0.0)
     for line in flight.summary().splitlines():
         logger.info("ulog: %s", line)
     stop = _StopFlag()

@@ -156,11 +156,14 @@ class Resampled:
         w = np.where(span > 0, (grid - t[j]) / np.where(span > 0, span, 1.0), 0.0)
         counter = flight.reset_counter
         w[counter[nxt] != counter[j]] = 0.0  # hold the state before a reset until it
-        self.covered = exact | (span <= gap_threshold_s * 1e6)
+        in_gap = span > gap_threshold_s * 1e6
+        w[in_gap] = 0.0  # not sent; the row holds the state before the gap (the CSV's x_m)
+        self.covered = exact | ~in_gap
         wc = w[:, None]
 
         def lerp(a: FloatArray) -> FloatArray:
-            out: FloatArray = (1.0 - wc) * a[j] + wc * a[nxt]
+            # On a state (w = 0) the state itself, whatever the next one holds (NaN included).
+            out: FloatArray = np.where(wc == 0.0, a[j], (1.0 - wc) * a[j] + wc * a[nxt])
             return out
 
         self.position_ned_m = lerp(flight.position_ned_m) + origin_shift_ned_m

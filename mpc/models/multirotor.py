@@ -279,6 +279,12 @@ class MultirotorParams:
         configs.schema.FieldError
             A :class:`ValueError` naming the key (``rotors``, ``rotors[i].max_thrust_n``, ...).
         """
+        if len(self.rotors) > MAX_ROTORS:
+            raise FieldError(
+                "rotors",
+                f"{len(self.rotors)} rotors: at most {MAX_ROTORS} (PX4's pass-through control"
+                " group 0 and the tick log's input field hold 8)",
+            )
         eigenvalues = np.linalg.eigvalsh(self.inertia_tensor_kg_m2)
         if not eigenvalues.min() > 0.0:
             raise FieldError(
@@ -287,6 +293,10 @@ class MultirotorParams:
                 f"{', '.join(f'{e:.4g}' for e in eigenvalues)} kg·m²",
             )
         hover_allocation(self)
+
+
+MAX_ROTORS = 8
+"""Rotors a vehicle may have: the motors of one SET_ACTUATOR_CONTROL_TARGET group."""
 
 
 def rotor_effectiveness(rotors: tuple[RotorParams, ...]) -> FloatArray:

@@ -152,11 +152,13 @@ X500 = [
 ]
 
 
-def _px4_geometry(rotors: list[RotorGeometry]) -> dict[str, float | int]:
+def _px4_geometry(rotors: list[RotorGeometry], *, axes: bool = True) -> dict[str, float | int]:
     values: dict[str, float | int] = {"CA_ROTOR_COUNT": len(rotors)}
     for i, r in enumerate(rotors):
-        for name, v in zip(("PX", "PY", "PZ", "KM"), (*r.position_frd_m, r.km), strict=True):
-            values[f"CA_ROTOR{i}_{name}"] = v
+        fields = (*r.position_frd_m, r.km, *r.axis_frd)
+        for name, v in zip(("PX", "PY", "PZ", "KM", "AX", "AY", "AZ"), fields, strict=True):
+            if axes or name[0] != "A":
+                values[f"CA_ROTOR{i}_{name}"] = v
     return values
 
 
@@ -193,7 +195,7 @@ def test_a_count_unanswered_or_non_finite_field_blocks_and_no_ca_rotor_is_only_s
 
 def test_the_role_reads_the_geometry_with_the_other_parameters() -> None:
     wanted = geometry_wanted(4)
-    assert len(wanted) == 1 + 4 * 4 and wanted["CA_ROTOR_COUNT"] == MAV_PARAM_TYPE_INT32
+    assert len(wanted) == 1 + 4 * 7 and wanted["CA_ROTOR_COUNT"] == MAV_PARAM_TYPE_INT32
     params = {name: (v, wanted[name]) for name, v in _px4_geometry(X500).items()} | {
         "COM_OF_LOSS_T": (0.2, MAV_PARAM_TYPE_REAL32)
     }
@@ -220,3 +222,19 @@ def test_a_model_with_rotors_gives_the_geometry_to_check_and_others_none() -> No
     assert rotor_geometry(model) == X500
     assert rotor_geometry(SimpleNamespace(n_inputs=9)) is None  # the Flying Platform: no rotors
     assert rotor_geometry(None) is None
+
+
+def test_a_tilted_axis_is_checked_and_a_missing_axis_is_px4s_default() -> None:
+    values = _px4_geometry(X500, axes=False)  # no CA_ROTORi_AX/AY/AZ: PX4's default (0, 0, -1)
+    assert check_geometry(values, X500) == []
+    values["CA_ROTOR1_AX"], values["CA_ROTOR1_AZ"] = 0.1, -0.995  # rotor 1 tilted 5.7 deg
+    (f,) = check_geometry(values, X500)
+    assert f.param == "CA_ROTOR1_AX" and f.blocking
+
+
+def test_rotor_fields_without_the_count_block() -> None:
+    """A lost CA_ROTOR_COUNT answer from a PX4 that has CA_ROTOR_* is not a PX4 <= 1.13."""
+    values = _px4_geometry(X500)
+    del values["CA_ROTOR_COUNT"]
+    (f,) = check_geometry(values, X500)
+    assert f.blocking and f.param == "CA_ROTOR_COUNT" and "refusing to fly" in f.text

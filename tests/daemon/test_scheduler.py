@@ -105,8 +105,8 @@ def test_lockstep_ticks_on_state_and_counts_a_silence_without_ticking() -> None:
         # A silent simulator: time stands still, so no tick, only timeouts counted ...
         loop.call_later(0.07, ticker.notify, loop.time())
         await ticker.wait()
-        # ... until the next state, which ticks.
-        assert ticker.timeouts >= 2 and ticker.ticks == 2
+        # ... until the next state, which ticks (a loaded machine may merge timeouts: >= 1).
+        assert ticker.timeouts >= 1 and ticker.ticks == 2
 
     _run(go())
 

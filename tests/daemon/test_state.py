@@ -363,3 +363,25 @@ def test_the_core_frame_gives_the_yaw_fixed_deviation(
     np.testing.assert_allclose(
         frame @ (x - r), deviation_yaw_fixed(s, ref_pos, reference_yaw), atol=1e-9
     )
+
+
+def _with_counter(t_us: int, counter: int, x: float = 1.0) -> object:
+    msg = _at(t_us, x)
+    msg.reset_counter = counter  # type: ignore[attr-defined]
+    return msg
+
+
+def test_an_estimator_reset_is_a_changed_counter_but_a_reboot_is_not() -> None:
+    est = StateEstimator("odometry")
+    for k in range(5):
+        est.update(_with_counter(1_000_000 + k * PERIOD_US, 5), 10.0 + k * 0.01)
+    assert est.resets == 0 and est.take_reset() is None
+    est.update(_with_counter(1_050_000, 6, x=3.5), 10.05)  # the counter moved, x stepped 2.5 m
+    reset = est.take_reset()
+    assert est.resets == 1 and reset is not None and est.take_reset() is None
+    assert (reset.old_counter, reset.new_counter) == (5, 6)
+    assert reset.position_step_m == pytest.approx(2.5)
+    # A reboot restarts the counter with the clock: a new time base, not an estimator reset.
+    est.heartbeat_gap()
+    assert est.update(_with_counter(2_000_000, 0), 15.0) is not None
+    assert est.reboots == 1 and est.resets == 1 and est.take_reset() is None

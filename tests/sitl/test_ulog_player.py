@@ -176,3 +176,20 @@ def test_sitl_refuses_a_bad_replay_in_one_line(
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "\n" not in err and expected in err, err
     assert not (tmp_path / "px4").exists()
+
+
+def test_a_state_next_to_an_invalid_one_is_still_sent(tmp_path: Path) -> None:
+    """Interpolating towards a NaN position must not lose the valid state it starts from."""
+    flight = load_for_replay(CUT)
+    position = flight.position_ned_m.copy()
+    position[11] = np.nan  # invalid (newer odometry marks an invalid sample NaN)
+    valid = flight.position_valid.copy()
+    valid[11] = False
+    object.__setattr__(flight, "position_ned_m", position)
+    object.__setattr__(flight, "position_valid", valid)
+    g = Resampled(flight, period_s=0.01, gap_threshold_s=0.05, origin_shift_ned_m=np.zeros(3))
+    on_state = np.flatnonzero(g.time_us == flight.time_us[0])
+    assert g.covered[0] and on_state.tolist() == [0]
+    around = (g.time_us > flight.time_us[10]) & (g.time_us < flight.time_us[12])
+    assert not g.covered[around].any()  # between a valid and the invalid state: not sent
+    assert np.isfinite(g.position_ned_m[g.covered]).all()
