@@ -52,6 +52,13 @@ How it counts, and why so
 * **Dump volume**: ``--dump-instr=no --dump-line=no`` (≈ 100–300 kB a dump); the parent parses
   each dump while the child runs (``summary:`` from the header, checked against ``totals:`` at
   the end) and deletes it, so the disk holds a few dumps at a time.
+* **No garbage collection in the ticks**: the child does ``gc.collect(); gc.freeze();
+  gc.disable()`` once its modules are loaded, as ``ihmpcd`` does with ``[realtime] gc_freeze =
+  true`` (its default, ``daemon/realtime.py``). A collection is the cost of the process's
+  allocation history, not of the tick it lands in: with the collector on, the child's own
+  records of the ticks made full collections due, one of 17.6 M instructions in a hover tick
+  of 0.36 M (natively the whole bench runs ~10 collections in its 38 k steps, none of the
+  oldest generation).
 * The child runs with ``OPENBLAS_NUM_THREADS=1``, ``OMP_NUM_THREADS=1`` (as the entry points
   set them; callgrind counts every thread, and an idle pool spinning would be counted) and
   ``PYTHONHASHSEED=0``; the controller's time budget is switched off (a tick under callgrind
@@ -220,21 +227,13 @@ class Marker:
     def harness(
         self, label: str, kind: str = "harness", count: int = HARNESS_SEGMENTS, between: int = 0
     ) -> None:
-        """Empty segments (after discarded warm-ups), with the cyclic garbage collector off:
-        a collection that the bench's allocations made due is not the harness's cost (it
-        would add ~260 k instructions to one segment in ~40). ``between``: turns of an
-        unmarked :func:`_loop` before each segment (work that must not be counted)."""
-        enabled = gc.isenabled()
-        gc.disable()
-        try:
-            for _ in range(HARNESS_WARMUP):
-                self.run({"kind": "warmup", "scenario": label}, _nothing)
-            for _ in range(count):
-                _loop(between)
-                self.run({"kind": kind, "scenario": label}, _nothing)
-        finally:
-            if enabled:
-                gc.enable()
+        """Empty segments, after discarded warm-ups. ``between``: turns of an unmarked
+        :func:`_loop` before each segment (work that must not be counted)."""
+        for _ in range(HARNESS_WARMUP):
+            self.run({"kind": "warmup", "scenario": label}, _nothing)
+        for _ in range(count):
+            _loop(between)
+            self.run({"kind": kind, "scenario": label}, _nothing)
 
     def wrap_step(self, step: Callable[..., Any], scenario: str) -> Callable[..., Any]:
         """``step`` with each call one segment; its solution's path recorded outside it."""
@@ -326,6 +325,13 @@ def _child(job_file: Path) -> int:
     if not marker.on_valgrind:
         print("instructions.py --child runs under valgrind only", file=sys.stderr)
         return 2
+    if job["kind"] != "loops":
+        _import_project()
+        import ihmpc.bench  # noqa: F401  (everything loaded before the collector is frozen)
+    # As ihmpcd with [realtime] gc_freeze = true (its default, daemon/realtime.py).
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     if job["kind"] == "loops":
         _child_loops(marker, job)
     else:
