@@ -4,9 +4,9 @@ Wall time on a shared 2-core machine moves with the load; the x86-64 instruction
 executes do not. This script counts them for the ticks of ``ihmpc bench mpc`` (``hover``,
 ``setpoint_shift``, ``goto``), one figure per ``Controller.step`` call with the harness
 subtracted, and reports mean, p50, p99 and max per scenario and per path: the ticks whose
-returned plan took 1 Algorithm-1 iteration, 2 or more, those whose certificate needed
-refinement (``Solution.certificate.refinements > 0``) and those with no new plan (a fallback,
-0 iterations).
+returned plan took 1 Algorithm-1 iteration, 2 or more, those whose certificate split pieces
+(``Solution.certificate.refinements > 0``, the last iteration's certificate) and those with no
+new plan (a fallback, 0 iterations).
 
 Usage (from the repository root)::
 
@@ -17,8 +17,9 @@ Usage (from the repository root)::
 ``[controller]`` and ``[reference]`` box; default the shipped ``flying_platform.toml``).
 ``--ticks N`` measures the first N ticks of each scenario as the bench flies it (default 600:
 hover's first 6 s, set-point shift's first two flights, goto's approach to its first box
-corner); ``--ticks 0`` the whole bench (2000, 1500 and 34 250 ticks). Runtime: about 35 ms of
-wall time per tick under callgrind, plus ~15 s of start-up a run (docs/performance.md).
+corner); ``--ticks 0`` the whole bench (2000, 1500 and 34 250 ticks). Runtime here: ~110 s
+by default, ~41 min with ``--ticks 0`` (30–70 ms of wall time a tick under callgrind, plus
+~10 s of start-up; docs/performance.md).
 
 How it counts, and why so
 -------------------------
@@ -42,7 +43,7 @@ How it counts, and why so
   therefore those of ``ihmpc bench mpc`` by construction, not a copy that could drift; a
   scenario not asked for flies 0 ticks (its controller is still built and warmed up).
 * **The harness is measured and subtracted**: a segment that calls a function doing nothing
-  through the same marked path (``Marker.run``) costs ~2 k instructions (the return from
+  through the same marked path (``Marker.run``) costs ~3.6 k instructions (the return from
   ``begin``, the Python call, the ctypes call of ``end``); 30 such segments are measured before
   each flight (after 10 discarded warm-ups, for CPython's specialising interpreter) and their
   median is subtracted from every tick. Its median, minimum and maximum are reported.
