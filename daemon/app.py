@@ -349,9 +349,7 @@ class Daemon:
             hold_max_s=self.cfg.supervisor.hold_max_s,
             autopilot_system_id=self.cfg.mavlink.autopilot_system_id,
         )
-        for f in findings:
-            logger.log(logging.ERROR if f.blocking else logging.WARNING, "%s", f.text)
-            self.mavlink.send_statustext(2 if f.blocking else 4, "ihmpcd: " + f.short)
+        self._report(findings)
 
     def _geometry_unknown(self) -> None:
         """A multirotor does not fly before the autopilot's geometry has been compared: at
@@ -377,7 +375,11 @@ class Daemon:
         )
         if not geometry:
             logger.info("autopilot rotor geometry matches the configuration's")
-        for f in geometry:
+        self._report(geometry)
+
+    def _report(self, findings: list[px4_params.Finding]) -> None:
+        """Each finding a log line and a STATUSTEXT: ERROR/CRITICAL when it stops the flight."""
+        for f in findings:
             logger.log(logging.ERROR if f.blocking else logging.WARNING, "%s", f.text)
             self.mavlink.send_statustext(2 if f.blocking else 4, "ihmpcd: " + f.short)
 

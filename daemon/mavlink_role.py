@@ -433,7 +433,7 @@ class MavlinkRole:
 
     def _on_param_value(self, m: Any) -> None:
         wanted = self.params.on_param_value(m.param_id, m.param_value, m.param_type)
-        if wanted and not self._missing(self._phase):
+        if wanted and not self.params.missing(self._phase):
             self._params_read.set()
 
     def _on_timesync(self, m: Any) -> None:
@@ -617,18 +617,14 @@ class MavlinkRole:
                 self._phase = phase
                 await self._read(phase)
                 if phase is self._phases[0] and self._on_extra_params is not None:
-                    self._on_extra_params(dict(self.params.values), self._missing(phase))
+                    self._on_extra_params(dict(self.params.values), self.params.missing(phase))
             self._on_params(dict(self.params.values), self.params.missing())
-
-    def _missing(self, names: list[str]) -> list[str]:
-        values = self.params.values
-        return [n for n in names if n not in values]
 
     async def _read(self, names: list[str]) -> None:
         """Ask for ``names`` until all answered or the retries are spent."""
         self._params_read.clear()
         for _ in range(self.config.command_retries + 1):
-            for name in self._missing(names):
+            for name in self.params.missing(names):
                 self.send(
                     self.codec.mav.param_request_read_encode(*self.autopilot, name.encode(), -1)
                 )
@@ -637,7 +633,7 @@ class MavlinkRole:
                     await self._params_read.wait()
             except TimeoutError:
                 pass
-            if not self._missing(names):
+            if not self.params.missing(names):
                 return
 
     async def timesync_loop(self) -> None:

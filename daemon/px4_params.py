@@ -92,9 +92,9 @@ class ParamReader:
         self.wanted = dict(WANTED if wanted is None else wanted)
         self.values: dict[str, float | int] = {}
 
-    def missing(self) -> list[str]:
-        """Names not read yet, in the wanted order."""
-        return [n for n in self.wanted if n not in self.values]
+    def missing(self, names: list[str] | None = None) -> list[str]:
+        """Names not read yet, of ``names`` (default: every wanted one), in their order."""
+        return [n for n in (self.wanted if names is None else names) if n not in self.values]
 
     def reset(self) -> None:
         """Forget everything (a reboot: the values may have changed)."""

@@ -11,6 +11,7 @@ import collections
 import dataclasses
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -55,6 +56,18 @@ _MAV_TYPES = {
     6: mavlink2.MAV_TYPE_HEXAROTOR,
     8: mavlink2.MAV_TYPE_OCTOROTOR,
 }
+
+
+def position_target(
+    time_boot_ms: int, position_ned_m: Sequence[float], yaw_rad: float
+) -> mavlink2.MAVLink_set_position_target_local_ned_message:
+    """The ground station's SET_POSITION_TARGET_LOCAL_NED to the companion: position and yaw."""
+    x, y, z = (float(v) for v in position_ned_m)
+    return mavlink2.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms & 0xFFFFFFFF, PX4_SYSTEM_ID, COMPANION_COMPONENT_ID,
+        mavlink2.MAV_FRAME_LOCAL_NED, POSITION_TYPE_MASK,
+        x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(yaw_rad), 0.0,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -380,12 +393,7 @@ class Simulation:
         if active != self._setpoint_sent:
             self._event(now, "setpoint", f"{active.position_ned_m} yaw {active.yaw_rad}")
         self._setpoint_sent, self._setpoint_sent_s = active, now
-        x, y, z = active.position_ned_m
-        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
-            round(now * 1e3), PX4_SYSTEM_ID, COMPANION_COMPONENT_ID,
-            mavlink2.MAV_FRAME_LOCAL_NED, POSITION_TYPE_MASK,
-            x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, active.yaw_rad, 0.0,
-        )  # fmt: skip
+        msg = position_target(round(now * 1e3), active.position_ned_m, active.yaw_rad)
         self._submit(msg, now, self.gcs_codec)
 
     def pop_tx(self, now_s: float) -> tuple[bytes, int]:

@@ -55,12 +55,11 @@ from sitl.modes import FlightMode
 from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer, ParamSpec, ParamType
 from sitl.px4 import RESULT_DENIED, Px4Emulator
 from sitl.sim import (
-    COMPANION_COMPONENT_ID,
     GCS_COMPONENT_ID,
     GCS_SYSTEM_ID,
-    POSITION_TYPE_MASK,
     PX4_COMPONENT_ID,
     PX4_SYSTEM_ID,
+    position_target,
 )
 from sitl.telemetry import autopilot_version
 from sitl.ulog_flight import Flight, load_flight, px4_custom_mode
@@ -447,12 +446,9 @@ class LogPlayer:
             self._last_nav = nav
         # The set-point before the state: a companion that ticks on the state has it then.
         if not silent and k % self._setpoint_every == 0:
-            x, y, z = (float(v) for v in g.setpoint_position_ned_m[k])
-            msg = mavlink2.MAVLink_set_position_target_local_ned_message(
-                t_us // 1000 & 0xFFFFFFFF, PX4_SYSTEM_ID, COMPANION_COMPONENT_ID,
-                mavlink2.MAV_FRAME_LOCAL_NED, POSITION_TYPE_MASK,
-                x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(g.setpoint_yaw_rad[k]), 0.0,
-            )  # fmt: skip
+            msg = position_target(
+                t_us // 1000, g.setpoint_position_ned_m[k], float(g.setpoint_yaw_rad[k])
+            )
             self._submit(msg, now, self.gcs_codec)
             self.setpoints_sent += 1
         if not silent and k % self._heartbeat_every == 0:
