@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from test_e2e_sitl import ROOT, write_config
 
+from daemon.can.backend import STOP_REPEATS
 from daemon.can.log import read_commands
 from daemon.supervisor import Mode
 from daemon.ticklog import TickLog, read_tick_log
@@ -102,21 +103,27 @@ def _check_bounds(f: CanFlight) -> None:
     cmds = read_commands(f.can_log)
     assert len(cmds) > 0
     assert (cmds.motor_raw >= 0).all() and (cmds.motor_raw <= 8191).all()
-    assert np.isfinite(cmds.servo_rad).all() and (np.abs(cmds.servo_rad) <= LIMIT).all()
     r = f.log.records
     sent = r[r["sent"] == 1]
     assert (np.abs(sent["actuators"]) <= 1).all()
-    # One RawCommand + ArrayCommand per sent tick (the SITL, and so the bus, is gone before
-    # the SIGTERM: no stop commands here; test_can_transport checks them), and the CAN log
-    # holds exactly what the tick log says was commanded — but for the answer to the SITL's
-    # last state when the SITL exits (and its slcan pty dies) while that answer is queued: the
-    # tick log's `sent` is "queued for the bus", and the daemon then logs the bus lost.
-    assert len(sent) - len(cmds) in (0, 1)
-    if len(cmds) < len(sent):
+    # One RawCommand + ArrayCommand per sent tick, and the CAN log holds exactly what the tick
+    # log says was commanded. Two races at the end of a lockstep run, both real: the SITL
+    # exits (and its slcan pty dies) while the answer to its last state is queued — the tick
+    # log's `sent` is "queued for the bus", and the daemon then logs the bus lost; or the
+    # pty outlives the SIGTERM long enough for some of the stop sequence (zero thrust, cut
+    # anywhere, test_can_transport checks it whole) to reach the bus.
+    extra = len(cmds) - len(sent)
+    assert -1 <= extra <= STOP_REPEATS, extra
+    if extra < 0:
         assert "CAN bus lost" in f.stderr
         sent = sent[: len(cmds)]
-    assert cmds.motor_control == pytest.approx(sent["actuators"][:, :3], abs=2e-4)
-    assert cmds.servo_rad == pytest.approx(sent["actuators"][:, 8:14] * LIMIT, abs=2e-4)
+    n, cmds_motor, cmds_servo = len(sent), cmds.motor_control, cmds.servo_rad
+    assert (cmds.motor_raw[n:] == 0).all()
+    tail = cmds_servo[n:]
+    assert (np.isnan(tail) | (tail == 0.0)).all()
+    assert np.isfinite(cmds_servo[:n]).all() and (np.abs(cmds_servo[:n]) <= LIMIT).all()
+    assert cmds_motor[:n] == pytest.approx(sent["actuators"][:, :3], abs=2e-4)
+    assert cmds_servo[:n] == pytest.approx(sent["actuators"][:, 8:14] * LIMIT, abs=2e-4)
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daemon.can.backend import STOP_REPEATS
 from daemon.ticklog import CAN_STATUS_FIELDS, read_tick_log
 from ihmpc.cli import main
 from ihmpc.replay import format_report, replay
@@ -114,7 +115,8 @@ def test_replay_checks_the_can_commands(
     assert report.ok and report.can is not None, format_report(report)
     assert report.can.compared >= 390
     assert report.can.max_fan_counts == 0 and report.can.max_flap_rad == 0.0
-    assert report.can.length_difference in (0, 3)  # + the stop commands, if the bus was up
+    # + the stop commands the bus took: all, none (the SITL gone first) or some (going)
+    assert 0 <= report.can.length_difference <= STOP_REPEATS
     # One RawCommand frame changed in a copy: caught, located, exit 1.
     bad = tmp_path / "bad"
     shutil.copytree(logs, bad)
