@@ -354,7 +354,7 @@ def qp_backend_times(
         out[name] = {}
         for case, x in cases.items():
             base = (problem._KF @ x).reshape(problem.n_constraints, problem.basis.size)
-            G, lo, hi = problem._sampled_rows(times, base)
+            G, lo, hi, _ = problem._sampled_rows(times, base)
             samples = np.empty(repeats)
             for k in range(repeats):
                 start = time.perf_counter_ns()

@@ -22,10 +22,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 from math import comb, e
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _native
 from .basis import LaguerreBasis
 
 FloatArray = NDArray[np.float64]
@@ -110,6 +112,9 @@ class CertificateKernel:
         Where a piece ``[a, b]`` is split: at ``a + split_ratio·(b − a)`` (Table I: 0.3).
     max_refinements
         Maximum refinement depth of a piece (Table I: 10).
+    native
+        Run the checks in the compiled kernels (:mod:`mpc._native`): None follows the process's
+        choice, True requires them, False keeps numpy. Same verdicts either way.
     """
 
     def __init__(
@@ -119,6 +124,7 @@ class CertificateKernel:
         exp_degree: int = 5,
         split_ratio: float = 0.3,
         max_refinements: int = 10,
+        native: bool | None = None,
     ) -> None:
         if exp_degree < 1:
             raise ValueError(f"exp_degree must be ≥ 1, got {exp_degree}")
@@ -191,6 +197,37 @@ class CertificateKernel:
         # One matmul gives both: columns [0, s+n_e) hull points, the rest tail terms.
         self._fast = np.ascontiguousarray(np.hstack([gamma0, tail]))
         self._n_hull = s + ne
+        module = _native.select(native)
+        self.compiled = None if module is None else self._compile(module)
+        """The compiled kernel (``mpc._kernels.Kernel``) holding these matrices, or None."""
+
+    def _compile(self, module: Any) -> Any:
+        """The same matrices in a compiled kernel."""
+        c = np.ascontiguousarray
+        return module.Kernel(
+            self.basis.size,
+            self.exp_degree,
+            self.basis.decay,
+            self.horizon_s,
+            self.split_ratio,
+            self.max_refinements,
+            c(self._fast),
+            c(self._poly),
+            c(self._derivative),
+            c(self._collocation),
+            c(self._nodes),
+            c(self._left),
+            c(self._right),
+            c(self._tail_peak),
+            c(self._binom),
+            c(self._beta0),
+            c(self._taylor0),
+            c(self._tail_shift),
+            c(self._tail_to_bern),
+            c(self._product),
+            c(self._exp_nodes),
+            c(self._to_bern),
+        )
 
     # -- the check --------------------------------------------------------------------------
 
@@ -204,6 +241,29 @@ class CertificateKernel:
         return self.refine(coefficients, lower, upper, np.flatnonzero(~ok))
 
     def monotone_check(
+        self,
+        coefficients: FloatArray,
+        times: FloatArray,
+        values: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+    ) -> NDArray[np.bool_]:
+        """Rows proven by the derivative test (:meth:`monotone_check_py`, compiled or not)."""
+        if self.compiled is None:
+            return self.monotone_check_py(coefficients, times, values, lower, upper)
+        c = np.ascontiguousarray
+        ok = np.empty(coefficients.shape[0], dtype=bool)
+        self.compiled.monotone(
+            c(coefficients, np.float64),
+            c(times, np.float64),
+            c(values, np.float64),
+            c(lower, np.float64),
+            c(upper, np.float64),
+            ok,
+        )
+        return ok
+
+    def monotone_check_py(
         self,
         coefficients: FloatArray,
         times: FloatArray,
@@ -285,6 +345,19 @@ class CertificateKernel:
         self, coefficients: FloatArray, lower: FloatArray, upper: FloatArray
     ) -> NDArray[np.bool_]:
         """Rows proven by the unrefined hulls of ``[0, T]`` and the tail bound of ``[T, ∞)``."""
+        if self.compiled is None:
+            return self.hull_check_py(coefficients, lower, upper)
+        c = np.ascontiguousarray
+        ok = np.empty(coefficients.shape[0], dtype=bool)
+        self.compiled.hull(
+            c(coefficients, np.float64), c(lower, np.float64), c(upper, np.float64), ok
+        )
+        return ok
+
+    def hull_check_py(
+        self, coefficients: FloatArray, lower: FloatArray, upper: FloatArray
+    ) -> NDArray[np.bool_]:
+        """:meth:`hull_check` in numpy."""
         y = coefficients @ self._fast
         hull, tail = y[:, : self._n_hull], y[:, self._n_hull :]
         ok = ((hull >= lower[:, None]) & (hull <= upper[:, None])).all(axis=1)
@@ -293,6 +366,39 @@ class CertificateKernel:
         return np.asarray(ok, dtype=bool)
 
     def refine(
+        self,
+        coefficients: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+        rows: NDArray[np.intp],
+        breakpoints: FloatArray | None = None,
+    ) -> Certificate:
+        """The refinement (:meth:`refine_py`), compiled or not."""
+        if self.compiled is None:
+            return self.refine_py(coefficients, lower, upper, rows, breakpoints)
+        c = np.ascontiguousarray
+        satisfied, violations, undecided, splits = self.compiled.refine(
+            c(coefficients, np.float64),
+            c(lower, np.float64),
+            c(upper, np.float64),
+            c(rows, np.int64),
+            None if breakpoints is None else c(breakpoints, np.float64),
+        )
+        if satisfied == 1:
+            return Certificate(True, (), (), splits)
+        return Certificate(None if satisfied < 0 else False, violations, undecided, splits)
+
+    def candidates(self, coefficients: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:func:`stationary_values` of rows ``coefficients`` (n_c, s), compiled or not."""
+        if self.compiled is not None:
+            c = np.ascontiguousarray(coefficients, np.float64)
+            t, f = np.empty_like(c), np.empty_like(c)
+            if self.compiled.candidates(c, t, f):
+                return t, f
+        # No compiled kernel, or a row of lower degree: numpy's general root finder.
+        return _candidates(self.basis, coefficients)
+
+    def refine_py(
         self,
         coefficients: FloatArray,
         lower: FloatArray,

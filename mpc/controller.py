@@ -179,7 +179,7 @@ class Controller:
     ) -> None:
         self.problem = problem
         m = problem.n_inputs
-        trim = np.zeros(m) if trim_input is None else np.asarray(trim_input, dtype=np.float64)
+        trim = np.zeros(m) if trim_input is None else np.array(trim_input, dtype=np.float64)
         if trim.shape != (m,) or not np.isfinite(trim).all():
             raise ValueError(f"trim_input: must be {m} finite values")
         if not period_s > 0:
@@ -207,6 +207,7 @@ class Controller:
         self.track_shifted_cost = False
         """Fill :attr:`Solution.shifted_cost` on every certified tick (4 µs; benchmarks)."""
         self._zero_reference = np.zeros(problem.n_states)
+        self._native = problem._native
         # P_s-orthogonal projection onto null(A): the steady state nearest to a state.
         null = null_space(problem.A)
         if null.size:
@@ -301,47 +302,75 @@ class Controller:
             ``requested_reference`` and ``effective_reference`` are set.
         """
         start_ns = time.perf_counter_ns()
-        xs = np.asarray(x, dtype=np.float64)
-        req = self._zero_reference if reference is None else np.asarray(reference, np.float64)
-        T = None if frame is None else np.asarray(frame, dtype=np.float64)
+        n = self.problem.n_states
+        xs = np.ascontiguousarray(x, dtype=np.float64)
+        req = (
+            self._zero_reference
+            if reference is None
+            else np.ascontiguousarray(reference, dtype=np.float64)
+        )
+        T = None if frame is None else np.ascontiguousarray(frame, dtype=np.float64)
         self.ticks += 1
-        # One reduction for both (a sum is finite only if every term is; an overflow to inf
-        # flags absurd values too).
-        if not math.isfinite(float(xs.sum()) + float(req.sum())) or (
-            T is not None and not np.isfinite(T).all()
-        ):
+        if xs.shape != (n,) or req.shape != (n,) or (T is not None and T.shape != (n, n)):
+            logger.error(
+                "state %s, reference %s, frame %s: expected (%d,), (%d,), (%d, %d); applying "
+                "the previous prediction",
+                xs.shape,
+                req.shape,
+                None if T is None else T.shape,
+                n,
+                n,
+                n,
+                n,
+            )
+            return self._fallback(Status.SOLVER_ERROR, start_ns, req, None)
+        k = self._native
+        if k is not None:
+            finite = k.finite(xs, req) and (T is None or k.finite(T))
+        else:
+            # One reduction for both (a sum is finite only if every term is; an overflow to
+            # inf flags absurd values too).
+            finite = math.isfinite(float(xs.sum()) + float(req.sum())) and (
+                T is None or bool(np.isfinite(T).all())
+            )
+        if not finite:
             # Not a solver failure but bad input: say so once per run of bad ticks, not 100/s.
             if not self._bad_state:
                 logger.warning("state or reference not finite: applying the previous prediction")
             self._bad_state = True
             return self._fallback(Status.SOLVER_ERROR, start_ns, req, None)
         self._bad_state = False
+        equal = np.array_equal if k is None else k.equal
         eff = self._effective
         if eff is None:
             eff = self._nearest_reference(xs, req, T)
         deadline = start_ns + self.time_budget_ns if self.time_budget_ns else None
-        new_request = self._requested is None or not np.array_equal(req, self._requested)
+        new_request = self._requested is None or not equal(req, self._requested)
         if new_request:
             self._requested = req.copy()
-            if eff is not req and not np.array_equal(eff, req):
+            if eff is not req and not equal(eff, req):
                 # A new request is passed through as it is when its plan certifies (the
                 # paper's behaviour: a 1 m shift uses the whole authority); the governor moves
                 # the reference only toward a request that is not admissible at once.
                 direct = self._direct(xs, req, T, deadline)
                 if direct is not None:
                     return self._accepted(direct, req, req, start_ns)
-        step = req - eff
-        dev = xs - eff
-        if T is not None:
-            dev = T @ dev
+        dev = np.empty(n)
+        if k is not None:
+            k.deviation(xs, eff, T, dev)
+        else:
+            dev[:] = xs - eff if T is None else T @ (xs - eff)
+        step = None
         direction = None
-        if step.any():
+        if eff is not req and not equal(eff, req):
+            step = req - eff
             direction = step if T is None else T @ step
         try:
-            solution = self.problem.solve(
+            solution = self.problem._solve(
                 dev,
+                start_ns,
                 direction=direction,
-                sample_times=self._seed,
+                times=self._seed,
                 warm_signs=self._seed_signs,
                 max_iterations=self.governor_iterations
                 if direction is not None
@@ -378,7 +407,7 @@ class Controller:
                 solution = dataclasses.replace(solution, fraction=0.0)
         if not solution.certified:
             return self._fallback(solution.status, start_ns, req, eff, solution)
-        if direction is not None:
+        if direction is not None and step is not None:
             kappa = solution.fraction
             # The last sliver of a step (the QP trades ~1/β of κ against its other costs) is
             # taken at once: a plan 0.1 mm or 0.1 mrad off its reference is the same plan.
@@ -401,8 +430,19 @@ class Controller:
         self._effective = eff.copy() if eff is req else eff
         self._no_plan = False
         self._accept(solution)
-        u = self.trim_input + solution.input_coefficients @ self.problem.basis.initial_value
-        return u, solution
+        return self._first_input(solution.coefficients), solution
+
+    def _first_input(self, eta: FloatArray) -> FloatArray:
+        """``trim + ũ(0)`` of coefficients ``eta``."""
+        u = np.empty(self.problem.n_inputs)
+        solver = self.problem._solver
+        if solver is not None:
+            solver.first_input(eta, self.trim_input, u)
+        else:
+            s = self.problem.basis.size
+            eta_u = eta[self.problem.n_states * s :].reshape(-1, s)
+            u[:] = self.trim_input + eta_u @ self.problem.basis.initial_value
+        return u
 
     def _direct(
         self, xs: FloatArray, req: FloatArray, T: FloatArray | None, deadline: int | None
@@ -477,7 +517,29 @@ class Controller:
 
     def _accept_instants(self, solution: Solution) -> None:
         """Seed the next tick with ``solution``'s active instants, shifted by the tick."""
-        shifted = solution.active_times - self.period_s
+        active = solution.active_times
+        if active.size == 0:
+            self._seed, self._seed_signs = self._initial_times, self._initial_signs
+            return
+        k = self._native
+        if k is not None:
+            total = self._initial_times.size + active.size
+            times = np.empty(total)
+            signs = np.empty((total, self.problem.n_constraints), dtype=np.int8)
+            count = k.seed(
+                active,
+                np.ascontiguousarray(solution.active_signs, dtype=np.int8),
+                self.period_s,
+                self._initial_times,
+                times,
+                signs,
+            )
+            if count == self._initial_times.size:
+                self._seed, self._seed_signs = self._initial_times, self._initial_signs
+            else:
+                self._seed, self._seed_signs = times[:count], signs[:count]
+            return
+        shifted = active - self.period_s
         keep = shifted > 0.0
         if keep.any():
             # Drop a shifted instant that lands on an initial one: duplicate QP rows.

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import block_diag, cho_factor, cho_solve, null_space, solve_triangular
 
+from . import _native
 from .basis import LaguerreBasis
 from .certificate import Certificate, CertificateKernel, _candidates
 from .qp import INFINITY, QPBackend, make_backend
@@ -120,6 +121,9 @@ class Problem:
     governor_margin
         Relative back-off of the QP's bounds while the governor moves the reference (≥
         ``margin``): input authority kept in reserve for what the model does not predict.
+    native
+        Compiled kernels (:mod:`mpc._native`): None follows the process's choice (compiled
+        when built), True requires them, False runs numpy only. The same plans either way.
     """
 
     def __init__(
@@ -141,6 +145,7 @@ class Problem:
         max_refinements: int = 10,
         governor_weight: float = 1.0,
         governor_margin: float | None = None,
+        native: bool | None = None,
     ) -> None:
         A_ = _matrix("A", A)
         n = A_.shape[0]
@@ -250,20 +255,58 @@ class Problem:
         scale = float(finite.max()) if finite.size else 1.0
         self.qp_tolerance = tolerance * scale
         """Absolute QP feasibility tolerance handed to the backend (relative × largest bound)."""
-        self.backend = make_backend(backend, self.n_free, tolerance=self.qp_tolerance)
+        self._native = _native.select(native)
+        self.backend = make_backend(
+            backend, self.n_free, tolerance=self.qp_tolerance, native=self._native is not None
+        )
         self._governor_backend: QPBackend | None = None
         self.kernel = CertificateKernel(
-            basis, exp_degree=exp_degree, split_ratio=split_ratio, max_refinements=max_refinements
+            basis,
+            exp_degree=exp_degree,
+            split_ratio=split_ratio,
+            max_refinements=max_refinements,
+            native=self._native is not None,
         )
+        self._compiled = self.kernel.compiled
         self._tau_mono = np.array(basis.monomial_coefficients)
         self._powers = np.arange(s)[:, None]
         self._initial_times = basis._initial_instants
+        # Contiguous copies for the compiled kernels (and one scratch row block for the
+        # unconstrained trajectory, which no Solution keeps).
+        self._KF = np.ascontiguousarray(self._KF)
+        self._KN = np.ascontiguousarray(self._KN)
+        self.F = np.ascontiguousarray(self.F)
+        self.N = np.ascontiguousarray(self.N)
+        self.P_s = np.ascontiguousarray(self.P_s)
+        self._base = np.empty((n_c, s))
+        self._no_signs = np.zeros(0, dtype=np.int8)
+        self._solver = None
+        """The compiled maps of (6) (``mpc._kernels.Solver``), or None."""
+        if self._native is not None:
+            self._solver = self._native.Solver(
+                self._KF,
+                self._KN,
+                self._KN_by_tau,
+                self.F,
+                self.N,
+                self.P_s,
+                np.ascontiguousarray(self._tau_mono),
+                np.ascontiguousarray(basis.initial_value),
+                basis.decay,
+                n,
+                m,
+                n_c,
+                s,
+                self.n_free,
+            )
 
     # -- helpers ----------------------------------------------------------------------------
 
     def unconstrained_cost(self, x0: ArrayLike) -> float:
         """``½ x0ᵀ P_s x0``: the optimum of (6) without (6c)."""
         x = np.asarray(x0, dtype=np.float64)
+        if self._solver is not None and x.flags.c_contiguous and x.shape == (self.n_states,):
+            return float(self._solver.cost(x, None))
         return 0.5 * float(x @ self.P_s @ x)
 
     def _sampled_rows(
@@ -272,30 +315,49 @@ class Problem:
         base: FloatArray,
         gov: _Governor | None = None,
         reserve: bool = False,
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """QP rows for instants ``times``: ``lower' − o ≤ G ξ ≤ upper' − o``.
+    ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+        """QP rows for instants ``times``: ``lower' − o ≤ G ξ ≤ upper' − o``, and whether ξ = 0
+        satisfies them all.
 
         With a governor the unknowns are ``(ξ, κ̂)``: one more column (the rows' change per
         unit κ̂) and one last row, the box ``0 ≤ κ ≤ 1``.
         """
-        # τ(t) from its monomial form: 4 array operations instead of the recurrence's dozen; the
-        # rounding of large powers only matters where e^{-λt} has made τ negligible.
-        tau = (self._tau_mono @ (times**self._powers)) * np.exp(-self.basis.decay * times)
-        rows = times.size * self.n_constraints
-        G = (tau.T @ self._KN_by_tau).reshape(rows, self.n_free)
-        offset = (base @ tau).T  # (N, n_c), instant-major like G
+        n_c, n_free = self.n_constraints, self.n_free
+        rows = times.size * n_c
         if gov is None:
             lo, hi = (
                 (self._gov_lower, self._gov_upper) if reserve else (self._qp_lower, self._qp_upper)
             )
-            return G, (lo - offset).reshape(-1), (hi - offset).reshape(-1)
-        G_aug = np.zeros((rows + 1, self.n_free + 1))
-        G_aug[:rows, : self.n_free] = G
-        G_aug[:rows, self.n_free] = (gov.per_unit @ tau).T.reshape(-1)
-        G_aug[rows, self.n_free] = 1.0
-        lower = np.append((self._gov_lower - offset).reshape(-1), gov.box_lower)
-        upper = np.append((self._gov_upper - offset).reshape(-1), gov.box_upper)
-        return G_aug, lower, upper
+        else:
+            lo, hi = self._gov_lower, self._gov_upper
+        solver = self._solver
+        if solver is not None:
+            if gov is None:
+                G, qlo, qhi = np.empty((rows, n_free)), np.empty(rows), np.empty(rows)
+                feasible = solver.rows(times, base, lo, hi, G, qlo, qhi)
+            else:
+                G = np.empty((rows + 1, n_free + 1))
+                qlo, qhi = np.empty(rows + 1), np.empty(rows + 1)
+                feasible = solver.rows_governed(
+                    times, base, gov.per_unit, lo, hi, gov.box_lower, gov.box_upper, G, qlo, qhi
+                )
+            return G, qlo, qhi, feasible
+        # τ(t) from its monomial form: 4 array operations instead of the recurrence's dozen; the
+        # rounding of large powers only matters where e^{-λt} has made τ negligible.
+        tau = (self._tau_mono @ (times**self._powers)) * np.exp(-self.basis.decay * times)
+        G = (tau.T @ self._KN_by_tau).reshape(rows, n_free)
+        offset = (base @ tau).T  # (N, n_c), instant-major like G
+        if gov is None:
+            qlo, qhi = (lo - offset).reshape(-1), (hi - offset).reshape(-1)
+        else:
+            G_aug = np.zeros((rows + 1, n_free + 1))
+            G_aug[:rows, :n_free] = G
+            G_aug[:rows, n_free] = (gov.per_unit @ tau).T.reshape(-1)
+            G_aug[rows, n_free] = 1.0
+            G = G_aug
+            qlo = np.append((lo - offset).reshape(-1), gov.box_lower)
+            qhi = np.append((hi - offset).reshape(-1), gov.box_upper)
+        return G, qlo, qhi, bool(np.all(qlo <= 0.0) and np.all(qhi >= 0.0))
 
     def _governor(self, x: FloatArray, direction: ArrayLike | None) -> _Governor | None:
         """The governor's variable for reference step ``direction`` (None: no step to take)."""
@@ -315,7 +377,8 @@ class Problem:
         # at the effective reference, so an admissible step is taken whole.
         star = 1.0 + float(x @ Pd) / h
         base_d = (self._KF @ d).reshape(self.n_constraints, self.basis.size)
-        return _Governor(d, star, root, -base_d / root, -root * star, root * (1.0 - star))
+        per_unit = np.ascontiguousarray(-base_d / root)
+        return _Governor(d, star, root, per_unit, -root * star, root * (1.0 - star))
 
     # -- Algorithm 1 ------------------------------------------------------------------------
 
@@ -380,20 +443,47 @@ class Problem:
             raise ProblemError(f"x0: must be a finite vector of {self.n_states} states")
         if max_iterations < 1:
             raise ProblemError("max_iterations: must be ≥ 1")
-        s, n_c = self.basis.size, self.n_constraints
-        if sample_times is None:
-            times = self._initial_times
-            signs = np.zeros(times.size * n_c, dtype=np.int8)
-        elif warm_signs is None:
+        times: FloatArray | None = None
+        if sample_times is not None:
             times = np.asarray(sample_times, dtype=np.float64)
-            times = np.unique(times[times >= 0.0])[:n_max]
-            signs = np.zeros(times.size * n_c, dtype=np.int8)
-        else:
-            times = np.asarray(sample_times, dtype=np.float64)[:n_max]
-            signs = np.array(warm_signs, dtype=np.int8)[: times.size].reshape(-1)  # a copy
+            if warm_signs is None:
+                times = np.unique(times[times >= 0.0])[:n_max]
+            else:
+                warm_signs = np.asarray(warm_signs, dtype=np.int8)
+        return self._solve(
+            np.ascontiguousarray(x),
+            start_ns,
+            direction=direction,
+            times=times,
+            warm_signs=warm_signs,
+            max_iterations=max_iterations,
+            n_max=n_max,
+            deadline_ns=deadline_ns,
+            reserve=reserve,
+        )
 
+    def _solve(
+        self,
+        x: FloatArray,
+        start_ns: int,
+        *,
+        direction: ArrayLike | None = None,
+        times: FloatArray | None = None,
+        warm_signs: NDArray[np.int8] | None = None,
+        max_iterations: int = 2,
+        n_max: int = 135,
+        deadline_ns: int | None = None,
+        reserve: bool = False,
+    ) -> Solution:
+        """:meth:`solve` for arguments already checked (the controller's call, once a tick):
+        ``x`` a finite, contiguous ``(n,)`` array; ``times`` None, or distinct instants ≥ 0
+        (any order, with ``warm_signs`` of shape ``(len(times), n_c)``)."""
+        s, n_c = self.basis.size, self.n_constraints
+        if times is None:
+            times, warm_signs = self._initial_times, None
+        elif times.size > n_max:
+            times = times[:n_max]
         gov = self._governor(x, direction)
-        box_sign = np.zeros(1 if gov is not None else 0, dtype=np.int8)
         kappa = 1.0
         if gov is not None:
             kappa = gov.star
@@ -401,92 +491,132 @@ class Problem:
             backend = self._governor_backend
             if backend is None:
                 backend = make_backend(
-                    self._backend_name, self.n_free + 1, tolerance=self.qp_tolerance
+                    self._backend_name,
+                    self.n_free + 1,
+                    tolerance=self.qp_tolerance,
+                    native=self._native is not None,
                 )
                 self._governor_backend = backend
         else:
             x_eff, backend = x, self.backend
-        base = (self._KF @ x_eff).reshape(n_c, s)
-        history: list[float] = []
-        status = Status.UNCERTIFIED
-        certificate: Certificate | None = None
-        converged = False
-        iterations = 0
-        xi = np.zeros(self.n_free)
         governed = gov is not None or reserve
         fast_lo, fast_hi = (
             (self._res_lower, self._res_upper) if governed else (self.lower, self.upper)
         )
-        if (gov is None or 0.0 <= kappa <= 1.0) and self.kernel.hull_check(
-            base, fast_lo, fast_hi
-        ).all():
+        base = self._base
+        k, solver = self._native, self._solver
+        if solver is not None:
+            proven = solver.base_hull(self._compiled, x_eff, base, fast_lo, fast_hi)
+        else:
+            base[...] = (self._KF @ x_eff).reshape(n_c, s)
+            proven = bool(self.kernel.hull_check_py(base, fast_lo, fast_hi).all())
+        if proven and (gov is None or 0.0 <= kappa <= 1.0):
             # The unconstrained optimum is proven feasible for all t: it is the optimum of (6)
             # and, being feasible at every instant, the solution of (9) on I_0 too.
-            history.append(self.unconstrained_cost(x_eff))
-            signs[:] = 0
             return self._solution(
                 Status.CERTIFIED,
                 True,
                 x_eff,
-                xi,
+                None,
                 1,
                 times,
-                signs,
-                history,
+                None,
+                [self.unconstrained_cost(x_eff)],
                 _PROVEN,
                 start_ns,
                 kappa,
             )
+        history: list[float] = []
+        xi = np.zeros(self.n_free)
         if self.n_free == 0 and gov is None:
             # No freedom left: F x0 is the only trajectory; it holds or (6) is infeasible.
-            certificate, _ = self._check(base)
-            if certificate.satisfied is False:
+            only, _ = self._check(base)
+            if only.satisfied is False:
                 return self._failed(Status.INFEASIBLE, 1, times, [], start_ns)
-            status = Status.CERTIFIED if certificate.satisfied else Status.UNCERTIFIED
+            status = Status.CERTIFIED if only.satisfied else Status.UNCERTIFIED
             history.append(self.unconstrained_cost(x))
             return self._solution(
                 status,
                 status is Status.CERTIFIED,
                 x,
-                xi,
+                None,
                 1,
                 times,
-                signs,
+                None,
                 history,
-                certificate,
+                only,
                 start_ns,
                 kappa,
             )
+        if warm_signs is None:
+            signs = np.zeros(times.size * n_c, dtype=np.int8)
+        else:
+            signs = np.array(warm_signs[: times.size], dtype=np.int8).reshape(-1)  # a copy
+        box_sign = np.zeros(1, dtype=np.int8) if gov is not None else self._no_signs
+        status = Status.UNCERTIFIED
+        certificate: Certificate | None = None
+        converged = False
+        iterations = 0
+        coeffs = base
+        x_now = x_eff
+        rows: tuple[FloatArray, FloatArray, FloatArray] | None = None
+        appended: FloatArray | None = None  # instants added since ``rows`` was built
         while True:
             iterations += 1
-            G, qlo, qhi = self._sampled_rows(times, base, gov, reserve)
-            if iterations == 1 and np.all(qlo <= 0.0) and np.all(qhi >= 0.0):
+            if rows is None or appended is None:
+                G, qlo, qhi, origin_feasible = self._sampled_rows(times, base, gov, reserve)
+            else:
+                # The earlier instants' rows are unchanged (same base, same bounds): only the
+                # new instants' are built; the governor's box row stays last.
+                G_new, lo_new, hi_new, _ = self._sampled_rows(appended, base, gov, reserve)
+                cut = G_new.shape[0] - appended.size * n_c  # 1 with the box row, else 0
+                keep = rows[0].shape[0] - cut
+                G = np.concatenate([rows[0][:keep], G_new])
+                qlo = np.concatenate([rows[1][:keep], lo_new])
+                qhi = np.concatenate([rows[2][:keep], hi_new])
+                origin_feasible = False  # only read on the first iteration
+            rows, appended = (G, qlo, qhi), None
+            if iterations == 1 and origin_feasible:
                 # The unconstrained minimiser is feasible: it solves (9) exactly.
                 xi = np.zeros(self.n_free)
                 signs = np.zeros(times.size * n_c, dtype=np.int8)
                 coeffs = base
                 x_now = x_eff
             else:
-                result = backend.solve(G, qlo, qhi, np.concatenate([signs, box_sign]))
+                warm = signs if gov is None else np.concatenate([signs, box_sign])
+                result = backend.solve(G, qlo, qhi, warm)
                 if result.x is None:
                     status = (
                         Status.INFEASIBLE if result.status == "infeasible" else Status.SOLVER_ERROR
                     )
                     return self._failed(status, iterations, times, history, start_ns)
-                if not np.isfinite(result.x).all():
+                if k is not None:
+                    if not k.finite(result.x):
+                        return self._failed(
+                            Status.SOLVER_ERROR, iterations, times, history, start_ns
+                        )
+                elif not np.isfinite(result.x).all():
                     return self._failed(Status.SOLVER_ERROR, iterations, times, history, start_ns)
-                xi = result.x[: self.n_free]
-                signs = result.signs[: times.size * n_c]
-                coeffs = base + (self._KN @ xi).reshape(n_c, s)
+                result_signs = result.signs
+                xi = np.ascontiguousarray(result.x[: self.n_free])
+                signs = result_signs[: times.size * n_c]
                 x_now = x_eff
+                if solver is not None:
+                    coeffs = np.empty((n_c, s))
+                    solver.coeffs(base, xi, coeffs)
+                else:
+                    coeffs = base + (self._KN @ xi).reshape(n_c, s)
                 if gov is not None:
-                    box_sign = result.signs[times.size * n_c :]
+                    box_sign = result_signs[times.size * n_c :]
                     # κ within [0, 1] exactly (the QP holds the box to its tolerance), and the
                     # rows certified below are those of the plan returned.
                     kappa = min(1.0, max(0.0, gov.star + float(result.x[self.n_free]) / gov.root))
                     coeffs = coeffs + (kappa - gov.star) * gov.root * gov.per_unit
-                    x_now = x - kappa * gov.direction
-            history.append(self.unconstrained_cost(x_now) + 0.5 * float(xi @ xi))
+                    x_now = np.ascontiguousarray(x - kappa * gov.direction)
+            if solver is not None:
+                history.append(solver.cost(x_now, xi))
+            else:
+                history.append(self.unconstrained_cost(x_now) + 0.5 * float(xi @ xi))
             certificate, new = self._check(coeffs, governed=governed)
             if certificate.satisfied is True:
                 status, converged = Status.CERTIFIED, True
@@ -503,15 +633,20 @@ class Problem:
                 status = Status.TIME_BUDGET
                 break
             if times.size:
-                new = new[np.min(np.abs(new[:, None] - times[None, :]), axis=1) > 1e-9]
+                if k is not None:
+                    new = new[: k.distinct(new, times, 1e-9)]
+                else:
+                    new = new[np.min(np.abs(new[:, None] - times[None, :]), axis=1) > 1e-9]
             if new.size == 0:
                 status = Status.UNCERTIFIED
                 break
             by_instant = signs.reshape(times.size, n_c)
+            appended = new
             if times.size + new.size > n_max:
-                keep = by_instant.any(axis=1)
-                times, by_instant = times[keep], by_instant[keep]
+                keep_instants = by_instant.any(axis=1)
+                times, by_instant = times[keep_instants], by_instant[keep_instants]
                 new = new[: max(0, n_max - times.size)]
+                appended = None  # instants dropped: the rows are built anew
                 if new.size == 0:  # every instant active at N_max: the same QP again
                     status = Status.UNCERTIFIED
                     break
@@ -538,40 +673,54 @@ class Problem:
         status: Status,
         converged: bool,
         x: FloatArray,
-        xi: FloatArray,
+        xi: FloatArray | None,
         iterations: int,
         times: FloatArray,
-        signs: NDArray[np.int8],
+        signs: NDArray[np.int8] | None,
         history: list[float],
         certificate: Certificate | None,
         start_ns: int,
         fraction: float = 1.0,
     ) -> Solution:
-        eta = self.F @ x + self.N @ xi
-        if signs.any():
+        """The solution ``η = F x + N ξ`` (``xi`` None: ξ = 0; ``signs`` None: none active)."""
+        if self._solver is not None:
+            eta = np.empty(self.F.shape[0])
+            self._solver.eta(x, xi, eta)
+        else:
+            eta = self.F @ x if xi is None else self.F @ x + self.N @ xi
+        active_times, active_signs = _NO_TIMES, _NO_SIGNS
+        sample_times = times if times is self._initial_times else None
+        if signs is not None and self._native is not None:
+            n = times.size
+            at, sorted_times = np.empty(n), np.empty(n)
+            asg = np.empty((n, self.n_constraints), dtype=np.int8)
+            count = self._native.active_set(times, signs, at, asg, sorted_times)
+            if count:
+                active_times, active_signs = at[:count], asg[:count]
+            sample_times = sorted_times
+        elif signs is not None and signs.any():
             by_instant = signs.reshape(-1, self.n_constraints)
             active = by_instant.any(axis=1)
             order = np.argsort(times[active])
             active_times = times[active][order]
             active_signs = by_instant[active][order]
-        else:
-            active_times, active_signs = _NO_TIMES, _NO_SIGNS
-        return Solution(
-            status=status,
-            certified=status is Status.CERTIFIED,
-            converged=converged,
-            cost=history[-1],
-            iterations=iterations,
-            sample_times=np.sort(times),
-            active_times=active_times,
-            active_signs=active_signs,
-            coefficients=eta,
-            cost_history=tuple(history),
-            solve_time_s=(time.perf_counter_ns() - start_ns) * 1e-9,
-            certificate=certificate,
-            basis=self.basis,
-            n_states=self.n_states,
-            fraction=fraction,
+        if sample_times is None:
+            sample_times = np.sort(times)
+        return Solution._new(
+            status,
+            converged,
+            history[-1],
+            iterations,
+            sample_times,
+            active_times,
+            active_signs,
+            eta,
+            tuple(history),
+            (time.perf_counter_ns() - start_ns) * 1e-9,
+            certificate,
+            self.basis,
+            self.n_states,
+            fraction,
         )
 
     def _check(
@@ -587,31 +736,65 @@ class Problem:
         # shifted plan then keeps the reserve for all t, so the next tick's reserve problem
         # has it as a candidate (docs/algorithm.md §7).
         lower, upper = (self._res_lower, self._res_upper) if governed else (self.lower, self.upper)
-        proven = self.kernel.hull_check(coeffs, lower, upper)
+        qp_lower, qp_upper = (
+            (self._gov_lower, self._gov_upper) if governed else (self._qp_lower, self._qp_upper)
+        )
+        compiled = self._compiled
+        if compiled is not None:
+            new = np.empty(coeffs.size)
+            breakpoints = np.empty_like(coeffs)
+            code, n_new, found = compiled.check(
+                coeffs, lower, upper, qp_lower, qp_upper, new, breakpoints
+            )
+            if code == 0:
+                return _PROVEN, _NO_TIMES
+            if code > 0:
+                new = new[:n_new]
+                if code == 1:
+                    return Certificate(False, found), new
+                if code == 2:
+                    return _PROVEN, new
+                rows = np.array(found, dtype=np.intp)
+                return self.kernel.refine(coeffs, lower, upper, rows, breakpoints), new
+            # code < 0: a row of lower degree; numpy's root finder below decides.
+        return self._check_py(coeffs, lower, upper, qp_lower, qp_upper)
+
+    def _check_py(
+        self,
+        coeffs: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+        qp_lower: FloatArray,
+        qp_upper: FloatArray,
+    ) -> tuple[Certificate, FloatArray]:
+        """:meth:`_check` in numpy."""
+        proven = self.kernel.hull_check_py(coeffs, lower, upper)
         if proven.all():
             return _PROVEN, _NO_TIMES
         rows = np.flatnonzero(~proven)
         c = coeffs[rows]
         t, f = _candidates(self.basis, c)
         lo, hi = lower[rows, None], upper[rows, None]
-        if governed:
-            qlo, qhi = self._gov_lower[rows, None], self._gov_upper[rows, None]
-        else:
-            qlo, qhi = self._qp_lower[rows, None], self._qp_upper[rows, None]
-        new = np.unique(t[(f > qhi) | (f < qlo)])
+        qlo, qhi = qp_lower[rows, None], qp_upper[rows, None]
+        new = np.sort(t[(f > qhi) | (f < qlo)])
+        if new.size > 1:
+            # One instant of each run closer than 1e-9 s: two rows sharing a stationary point
+            # (a symmetric pair of actuators) give it twice, equal but for rounding, and two
+            # such QP rows are one constraint twice (degenerate for an active-set solver).
+            new = new[np.concatenate(([True], np.diff(new) > 1e-9))]
         excess = np.maximum(f - hi, lo - f)
         if (excess > 0.0).any():
             worst = np.argmax(excess, axis=1)
             bad = np.flatnonzero(excess.max(axis=1) > 0.0)
             found = tuple((int(rows[i]), float(t[i, worst[i]])) for i in bad)
             return Certificate(False, found), new
-        monotone = self.kernel.monotone_check(c, t, f, lo[:, 0], hi[:, 0])
+        monotone = self.kernel.monotone_check_py(c, t, f, lo[:, 0], hi[:, 0])
         if monotone.all():
             return _PROVEN, new
         breakpoints = np.zeros_like(coeffs)
         breakpoints[rows] = t
         open_rows = rows[~monotone]
-        return self.kernel.refine(coeffs, lower, upper, open_rows, breakpoints), new
+        return self.kernel.refine_py(coeffs, lower, upper, open_rows, breakpoints), new
 
     def _failed(
         self,

@@ -19,6 +19,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _native
+
 FloatArray = NDArray[np.float64]
 
 __all__ = ["BACKENDS", "INFINITY", "QPBackend", "QPResult", "make_backend"]
@@ -41,12 +43,11 @@ class QPResult:
     duals
         One multiplier per row of G (sign: > 0 upper bound active, < 0 lower bound active);
         ``active`` tells which rows the backend considers active.
-    active
-        Boolean per row: the row's multiplier is non-zero (exactly, for an active-set solver;
-        above the backend's documented threshold for an interior-point solver).
     signs
         Per row: +1 upper bound active, −1 lower bound active, 0 inactive (a warm start for the
-        next solve).
+        next solve). A row is active when its multiplier is non-zero (exactly, for an
+        active-set solver; above the backend's documented threshold for an interior-point
+        solver); :attr:`active` is ``signs != 0``.
     status
         ``"optimal"``, ``"infeasible"`` or ``"error"``.
     iterations
@@ -55,13 +56,13 @@ class QPResult:
 
     x: FloatArray | None
     duals: FloatArray
-    active: NDArray[np.bool_]
+    signs: NDArray[np.int8]
     status: str
     iterations: int
 
     @property
-    def signs(self) -> NDArray[np.int8]:
-        return np.asarray(np.sign(self.duals) * self.active, dtype=np.int8)
+    def active(self) -> NDArray[np.bool_]:
+        return np.asarray(self.signs != 0)
 
 
 class QPBackend(Protocol):
@@ -107,11 +108,11 @@ class DaqpBackend:
 
     name = "daqp"
 
-    def __init__(self, n_vars: int, *, tolerance: float = 1e-6) -> None:
+    def __init__(self, n_vars: int, *, tolerance: float = 1e-6, native: bool | None = None) -> None:
         self._daqp = _import("daqp", "daqp")
-        self._hessian = np.eye(n_vars)
-        self._gradient = np.zeros(n_vars)
+        self._n_vars = n_vars
         self._tolerance = float(tolerance)
+        self._native = _native.select(native)
 
     def solve(
         self,
@@ -121,23 +122,37 @@ class DaqpBackend:
         warm: NDArray[np.int8] | None = None,
     ) -> QPResult:
         # DAQP's sense flags: 1 = active, 2 = lower; so 1 upper-active, 3 lower-active.
-        sense = _DAQP_SENSE[warm + 1] if warm is not None else None
+        k = self._native
+        sense = None
+        if warm is not None:
+            if k is not None:
+                sense = np.empty(warm.size, dtype=np.int32)
+                k.daqp_sense(np.ascontiguousarray(warm, dtype=np.int8), sense)
+            else:
+                sense = _DAQP_SENSE[warm + 1]
+        # H = None, f = None: DAQP's least-distance problem (H = I, f = 0) as such, without
+        # factorising an identity and forming G·I⁻¹ (~20 k instructions a call); the same
+        # iterates (tests/mpc/test_problem.py).
         x, _, exitflag, info = self._daqp.solve(  # type: ignore[attr-defined]
-            self._hessian,
-            self._gradient,
+            None,
+            None,
             G,
             upper,
             lower,
             sense,
             primal_tol=self._tolerance,
         )
-        duals = np.asarray(info["lam"], dtype=np.float64)
-        active = duals != 0.0
+        duals = np.ascontiguousarray(info["lam"], dtype=np.float64)
+        if k is not None:
+            signs = np.empty(duals.size, dtype=np.int8)
+            k.qp_signs(duals, signs)
+        else:  # an active-set solver's inactive multipliers are exactly 0
+            signs = np.sign(duals).astype(np.int8)
         iterations = int(info["iterations"])
         if exitflag >= 1:
-            return QPResult(np.asarray(x, dtype=np.float64), duals, active, "optimal", iterations)
+            return QPResult(np.asarray(x, dtype=np.float64), duals, signs, "optimal", iterations)
         status = "infeasible" if exitflag == -1 else "error"
-        return QPResult(None, duals, active, status, iterations)
+        return QPResult(None, duals, signs, status, iterations)
 
 
 class PiqpBackend:
@@ -151,7 +166,12 @@ class PiqpBackend:
     name = "piqp"
 
     def __init__(
-        self, n_vars: int, *, tolerance: float = 1e-6, active_threshold: float = 1e-6
+        self,
+        n_vars: int,
+        *,
+        tolerance: float = 1e-6,
+        active_threshold: float = 1e-6,
+        native: bool | None = None,
     ) -> None:
         self._piqp = _import("piqp", "piqp")
         self._hessian = np.asfortranarray(np.eye(n_vars))
@@ -187,23 +207,25 @@ class PiqpBackend:
             bad = status == piqp.PIQP_PRIMAL_INFEASIBLE  # type: ignore[attr-defined]
             zeros = np.zeros(n_rows)
             return QPResult(
-                None, zeros, zeros.astype(bool), "infeasible" if bad else "error", iterations
+                None, zeros, zeros.astype(np.int8), "infeasible" if bad else "error", iterations
             )
         duals = np.asarray(result.z_u, dtype=np.float64) - np.asarray(result.z_l, np.float64)
         scale = max(1.0, float(np.abs(duals).max(initial=0.0)))
         active = np.abs(duals) > self._threshold * scale
-        return QPResult(
-            np.asarray(result.x, dtype=np.float64), duals, active, "optimal", iterations
-        )
+        signs = np.asarray(np.sign(duals) * active, dtype=np.int8)
+        return QPResult(np.asarray(result.x, dtype=np.float64), duals, signs, "optimal", iterations)
 
 
 BACKENDS: dict[str, Callable[..., QPBackend]] = {"daqp": DaqpBackend, "piqp": PiqpBackend}
 
 
-def make_backend(name: str, n_vars: int, *, tolerance: float = 1e-6) -> QPBackend:
-    """Instantiate the backend called ``name`` for ``n_vars`` unknowns."""
+def make_backend(
+    name: str, n_vars: int, *, tolerance: float = 1e-6, native: bool | None = None
+) -> QPBackend:
+    """Instantiate the backend called ``name`` for ``n_vars`` unknowns (``native``: the
+    compiled glue of :mod:`mpc._native`, as :class:`mpc.Problem` takes it)."""
     try:
         factory = BACKENDS[name]
     except KeyError:
         raise ValueError(f"unknown QP backend {name!r}; choose one of {sorted(BACKENDS)}") from None
-    return factory(n_vars, tolerance=tolerance)
+    return factory(n_vars, tolerance=tolerance, native=native)

@@ -15,6 +15,8 @@ FloatArray = NDArray[np.float64]
 
 __all__ = ["Solution", "Status"]
 
+_NAN = float("nan")
+
 
 class Status(StrEnum):
     """Outcome of :meth:`Problem.solve` (and of :meth:`mpc.Controller.step`)."""
@@ -94,6 +96,51 @@ class Solution:
     shifted_cost: float = float("nan")
     """Controller only: J of the previous certified plan shifted by the tick (NaN if none; on
     a certified tick only with ``Controller.track_shifted_cost``)."""
+
+    @classmethod
+    def _new(
+        cls,
+        status: Status,
+        converged: bool,
+        cost: float,
+        iterations: int,
+        sample_times: FloatArray,
+        active_times: FloatArray,
+        active_signs: NDArray[np.int8],
+        coefficients: FloatArray,
+        cost_history: tuple[float, ...],
+        solve_time_s: float,
+        certificate: Certificate | None,
+        basis: LaguerreBasis,
+        n_states: int,
+        fraction: float,
+    ) -> Solution:
+        """Algorithm 1's result without the frozen ``__init__`` (one ``object.__setattr__`` a
+        field, ~8 k instructions a tick): every field set at once, the controller's at their
+        defaults."""
+        self = object.__new__(cls)
+        self.__dict__.update(
+            status=status,
+            certified=status is Status.CERTIFIED,
+            converged=converged,
+            cost=cost,
+            iterations=iterations,
+            sample_times=sample_times,
+            active_times=active_times,
+            active_signs=active_signs,
+            coefficients=coefficients,
+            cost_history=cost_history,
+            solve_time_s=solve_time_s,
+            certificate=certificate,
+            basis=basis,
+            n_states=n_states,
+            fallback_from=None,
+            fraction=fraction,
+            requested_reference=None,
+            effective_reference=None,
+            shifted_cost=_NAN,
+        )
+        return self
 
     @property
     def ok(self) -> bool:

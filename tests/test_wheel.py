@@ -43,49 +43,28 @@ def _run(cmd: list[str], cwd: Path, timeout_s: float) -> subprocess.CompletedPro
     return proc
 
 
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    try:
-        import setuptools
-    except ImportError:  # pragma: no cover - the test extra installs it
-        pytest.fail("setuptools is not installed: pip install -e '.[test]'")
-    if int(setuptools.__version__.split(".")[0]) < 77:
-        pytest.fail(f"setuptools {setuptools.__version__} < 77: pip install -e '.[test]'")
+def _build_wheel(tmp_path_factory: pytest.TempPathFactory, env: dict[str, str]) -> Path:
     src = tmp_path_factory.mktemp("src")
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "setup.py"):
         shutil.copy2(ROOT / name, src / name)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.so")  # the in-place build's
     for package in PACKAGES:
         shutil.copytree(ROOT / package, src / package, ignore=ignore)
     out = tmp_path_factory.mktemp("wheel")
-    _run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(out), str(src)],
-        cwd=src,
-        timeout_s=120,
-    )  # fmt: skip
+    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+           "-w", str(out), str(src)]  # fmt: skip
+    base = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    proc = subprocess.run(
+        cmd, cwd=src, env={**base, **env}, capture_output=True, text=True, timeout=180
+    )
+    assert proc.returncode == 0, f"{' '.join(cmd)}\n{proc.stdout}\n{proc.stderr}"
     (built,) = out.glob("ihmpc-*.whl")
     return built
 
 
-def test_wheel_holds_the_packages_and_the_configs(wheel: Path) -> None:
-    names = set(zipfile.ZipFile(wheel).namelist())
-    for package in PACKAGES:
-        assert f"{package}/__init__.py" in names, package
-    for data in SHIPPED:
-        assert data in names, data
-    assert "configs/schema.py" in names and "configs/files.py" in names
-    assert not any(n.startswith("tests/") for n in names)
-
-
-@pytest.fixture(scope="module")
-def venv(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    target = tmp_path_factory.mktemp("venv") / "venv"
-    _run(
-        [sys.executable, "-m", "venv", "--without-pip", str(target)],
-        cwd=target.parent,
-        timeout_s=60,
-    )
+def _install(wheel: Path, target: Path) -> Path:
+    """A fresh venv with ``wheel`` and, through a .pth line, the project venv's dependencies."""
+    _run([sys.executable, "-m", "venv", "--without-pip", str(target)], target.parent, 60)
     python = target / "bin" / "python"
     purelib = Path(
         _run(
@@ -109,6 +88,65 @@ def venv(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     }
     (purelib / "zz_project_dependencies.pth").write_text("\n".join(sorted(deps)) + "\n")
     return target
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    try:
+        import setuptools
+    except ImportError:  # pragma: no cover - the test extra installs it
+        pytest.fail("setuptools is not installed: pip install -e '.[test]'")
+    if int(setuptools.__version__.split(".")[0]) < 77:
+        pytest.fail(f"setuptools {setuptools.__version__} < 77: pip install -e '.[test]'")
+    return _build_wheel(tmp_path_factory, {})
+
+
+_KERNELS = "import mpc._native as k; print(k.description)"
+
+
+def test_the_wheel_builds_the_compiled_kernels(wheel: Path, venv: Path, tmp_path: Path) -> None:
+    if not (shutil.which("gcc") or shutil.which("cc")):
+        pytest.skip("no C compiler: the wheel holds no mpc._kernels")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert any(n.startswith("mpc/_kernels.") and n.endswith(".so") for n in names), names
+    out = _run([str(venv / "bin" / "python"), "-c", _KERNELS], tmp_path, 60).stdout
+    assert out.startswith("compiled (mpc._kernels)")
+
+
+def test_without_a_compiler_the_wheel_falls_back_to_numpy(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    """``CC=false``: setup.py's extension is optional, so the build goes on without it and the
+    installed package says it runs the pure-Python kernels, and flies."""
+    built = _build_wheel(tmp_path_factory, {"CC": "false", "LDSHARED": "false"})
+    assert not any(n.endswith(".so") for n in zipfile.ZipFile(built).namelist())
+    target = _install(built, tmp_path_factory.mktemp("venv-nocc") / "venv")
+    out = _run([str(target / "bin" / "python"), "-c", _KERNELS], tmp_path, 60).stdout
+    assert out.startswith("pure Python (mpc._kernels not built"), out
+    code = (
+        "import numpy as np; from mpc import Controller; "
+        "from mpc.models.flying_platform import FlyingPlatform as P; "
+        "c = Controller.for_model(P()); x = np.zeros(12); x[0] = 1.0; "
+        "print(c.step(x)[1].status.value)"
+    )
+    assert _run([str(target / "bin" / "python"), "-c", code], tmp_path, 120).stdout.strip() == (
+        "certified"
+    )
+
+
+def test_wheel_holds_the_packages_and_the_configs(wheel: Path) -> None:
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for package in PACKAGES:
+        assert f"{package}/__init__.py" in names, package
+    for data in SHIPPED:
+        assert data in names, data
+    assert "configs/schema.py" in names and "configs/files.py" in names
+    assert not any(n.startswith("tests/") for n in names)
+
+
+@pytest.fixture(scope="module")
+def venv(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _install(wheel, tmp_path_factory.mktemp("venv") / "venv")
 
 
 def test_installed_packages_come_from_the_wheel(venv: Path, tmp_path: Path) -> None:

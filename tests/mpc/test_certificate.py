@@ -110,7 +110,10 @@ def test_certificate_never_says_satisfied_when_the_grid_finds_a_violation(
         # curve 5.9e-5 below a bound set at its grid minimum, reported at an instant where it
         # equals the bound to 4e-15); the exact check below confirms the violation.
         assert value > upper - tol or value < lower + tol
-        assert exact  # the exact check agrees
+        # The exact check agrees, unless the violation is of rounding size (a bound set at the
+        # curve's own value, as a grid point at t = 0 gives): then the two computations of
+        # the same value may fall either side of it.
+        assert exact or lower - tol <= value <= upper + tol
     if violated_on_grid:
         assert cert.satisfied is not True
         assert exact

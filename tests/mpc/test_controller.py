@@ -67,10 +67,21 @@ def test_solver_exception_does_not_escape(monkeypatch: pytest.MonkeyPatch) -> No
     def broken(*args: object, **kwargs: object) -> None:
         raise np.linalg.LinAlgError("singular")
 
+    # The tick's own entry (checked arguments) and the public one (retries, direct steps).
+    monkeypatch.setattr(ctrl.problem, "_solve", broken)
     monkeypatch.setattr(ctrl.problem, "solve", broken)
     u, sol = ctrl.step(np.array([0.2, 0.0]))
     assert sol.status is Status.FALLBACK and sol.fallback_from is Status.SOLVER_ERROR
     assert np.isfinite(u).all()
+
+
+def test_a_state_of_the_wrong_shape_falls_back(caplog: pytest.LogCaptureFixture) -> None:
+    ctrl = small_controller()
+    ctrl.step(np.array([0.2, 0.0]))
+    u, sol = ctrl.step(np.array([0.2, 0.0, 0.0]))
+    assert sol.status is Status.FALLBACK and sol.fallback_from is Status.SOLVER_ERROR
+    assert np.isfinite(u).all()
+    assert "expected (2,)" in caplog.text
 
 
 def test_warm_start_shifts_active_instants(platform: Controller) -> None:

@@ -7,6 +7,7 @@ The plant is the controller's own linear model with the input held over each tic
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -187,13 +188,15 @@ def test_an_uncertified_tick_applies_the_shifted_certified_plan(
     _, first = ctrl.step(x, np.zeros(12))
     assert first.certified
     eff = first.effective_reference
-    real_solve = ctrl.problem.solve
+    # Every solve uncertified: the tick's own entry and the public one (retries, direct steps).
+    real_solve, real_tick = ctrl.problem.solve, ctrl.problem._solve
+    for name, real in (("solve", real_solve), ("_solve", real_tick)):
 
-    def uncertified(*args: object, **kwargs: object) -> object:
-        sol = real_solve(*args, **kwargs)  # type: ignore[arg-type]
-        return dataclasses.replace(sol, status=Status.UNCERTIFIED, certified=False)
+        def uncertified(*args: object, _real: Any = real, **kwargs: object) -> object:
+            sol = _real(*args, **kwargs)
+            return dataclasses.replace(sol, status=Status.UNCERTIFIED, certified=False)
 
-    monkeypatch.setattr(ctrl.problem, "solve", uncertified)
+        monkeypatch.setattr(ctrl.problem, name, uncertified)
     target = np.zeros(12)
     target[0] = -2.0  # a new request: it must not move the reference without a certified plan
     for k in (1, 2, 3):
@@ -206,6 +209,7 @@ def test_an_uncertified_tick_applies_the_shifted_certified_plan(
             0.5 * sol.coefficients @ ctrl.problem.H @ sol.coefficients
         )
     monkeypatch.setattr(ctrl.problem, "solve", real_solve)
+    monkeypatch.setattr(ctrl.problem, "_solve", real_tick)
     _, sol = ctrl.step(x, target)
     assert sol.certified
 

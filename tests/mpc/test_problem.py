@@ -134,7 +134,7 @@ def test_certified_solution_matches_a_densely_sampled_qp(platform: Problem) -> N
     # lower bound, and a tight one.
     dense = np.linspace(0.0, 20.0 / platform.basis.decay, 801)
     base = (platform._KF @ x0).reshape(platform.n_constraints, platform.basis.size)
-    G, lo, hi = platform._sampled_rows(dense, base)
+    G, lo, hi, _ = platform._sampled_rows(dense, base)
     # _sampled_rows backs the bounds off by the problem's margin; use the true bounds here.
     tau = platform.basis(dense)
     offset = (base @ tau).T.reshape(-1)

@@ -1,0 +1,1417 @@
+/* mpc._kernels: the certificate and the QP rows of Algorithm 1, compiled.
+ *
+ * The same maths as the pure-Python kernels in mpc/certificate.py and mpc/problem.py (their
+ * docstrings hold the derivations); this file only does it without the interpreter and numpy's
+ * per-call dispatch, which were ~75 % of a tick's instructions (docs/performance.md). The
+ * constant matrices are built once by Python (CertificateKernel) and copied in, so both paths
+ * use the same numbers. Plain C99 and the CPython API with the buffer protocol: no numpy
+ * headers, nothing to build but this file (a Cortex-A9 board compiles it in seconds).
+ *
+ * Floating point: built with -ffp-contract=off (setup.py) so no compiler fuses a*b+c on one
+ * architecture and not on another; results then differ from numpy's (BLAS, SIMD) only by the
+ * order of a few additions, ~1e-16 relative (tests/mpc/test_kernels.py).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <float.h>
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+#define MAX_S 16 /* basis size s; more is refused at construction */
+#define MAX_E 16 /* exponential degree n_e */
+
+/* ---------------------------------------------------------------- buffers ------------ */
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} Buf;
+
+static void release(Buf *b) {
+    if (b->held) {
+        PyBuffer_Release(&b->view);
+        b->held = 0;
+    }
+}
+
+/* A C-contiguous buffer of `n` items (n < 0: any) of one kind: 'd' double, 'b' one byte,
+ * 'i' integer (4 or 8 bytes). Without PyBUF_FORMAT (numpy formats a string for it on every
+ * call, ~40 % of the cost of a small call): only the item size is checked, so the Python side
+ * passes float64 where a double is expected (mpc/problem.py, mpc/certificate.py do). */
+static int get(PyObject *obj, Buf *b, char kind, Py_ssize_t n, int writable, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    b->held = 0;
+    if (PyObject_GetBuffer(obj, &b->view, flags) < 0) {
+        PyErr_Format(PyExc_TypeError, "%s: a C-contiguous%s array", name,
+                     writable ? " writable" : "");
+        return -1;
+    }
+    b->held = 1;
+    Py_ssize_t size = b->view.itemsize;
+    int ok = kind == 'd' ? size == 8 : (kind == 'b' ? size == 1 : (size == 4 || size == 8));
+    if (!ok) {
+        PyErr_Format(PyExc_TypeError, "%s: wrong item size %zd", name, size);
+        release(b);
+        return -1;
+    }
+    Py_ssize_t items = b->view.len / size;
+    if (n >= 0 && items != n) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd items, expected %zd", name, items, n);
+        release(b);
+        return -1;
+    }
+    return 0;
+}
+
+static inline double *D(Buf *b) { return (double *)b->view.buf; }
+static inline Py_ssize_t N(Buf *b) { return b->view.len / b->view.itemsize; }
+static inline Py_ssize_t IX(Buf *b, Py_ssize_t k) {
+    return b->view.itemsize == 8 ? (Py_ssize_t)((long long *)b->view.buf)[k]
+                                 : (Py_ssize_t)((int *)b->view.buf)[k];
+}
+
+/* ---------------------------------------------------------------- the kernel --------- */
+
+typedef struct {
+    PyObject_HEAD
+    int s, ne, nh;       /* basis size, n_e, hull points s + n_e */
+    int max_ref;
+    double lam, horizon, ratio;
+    double *mem;         /* one allocation for every matrix below */
+    double *fast;        /* (s, nh + s): hull points on [0, T], then tail terms */
+    double *poly;        /* (s, s): monomial coefficients of τ̂ */
+    double *deriv;       /* (s, s): h·P' in Bernstein form */
+    double *coll;        /* (s, s): Bernstein coefficients from values at the nodes */
+    double *nodes;       /* (s,) */
+    double *left, *right;             /* (s, s): de Casteljau at the split ratio */
+    double *tail_peak;   /* (s,) */
+    double *binom;       /* (s, s): C(j, k), j ≥ k */
+    double *beta0, *taylor0, *tail_shift, *tail_to_bern; /* (s, s) */
+    double *product;     /* (s (n_e + 1), nh) */
+    double *exp_nodes;   /* (n_e + 1,) */
+    double *to_bern;     /* (s, s): power basis on [0, 1] to Bernstein */
+} Kernel;
+
+static void Kernel_dealloc(Kernel *self) {
+    free(self->mem);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int copy_in(PyObject *obj, double *dst, Py_ssize_t n, const char *name) {
+    Buf b;
+    if (get(obj, &b, 'd', n, 0, name) < 0) return -1;
+    memcpy(dst, D(&b), (size_t)n * sizeof(double));
+    release(&b);
+    return 0;
+}
+
+static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
+    static char *names[] = {"size", "exp_degree", "decay", "horizon", "split_ratio",
+                            "max_refinements", "fast", "poly", "derivative", "collocation",
+                            "nodes", "left", "right", "tail_peak", "binom", "beta0", "taylor0",
+                            "tail_shift", "tail_to_bern", "product", "exp_nodes", "to_bern", NULL};
+    int s, ne, max_ref;
+    double lam, horizon, ratio;
+    PyObject *m[16];
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "iidddiOOOOOOOOOOOOOOOO", names, &s, &ne, &lam,
+                                     &horizon, &ratio, &max_ref, &m[0], &m[1], &m[2], &m[3],
+                                     &m[4], &m[5], &m[6], &m[7], &m[8], &m[9], &m[10], &m[11],
+                                     &m[12], &m[13], &m[14], &m[15]))
+        return -1;
+    if (s < 1 || s > MAX_S || ne < 1 || ne > MAX_E || max_ref < 0) {
+        PyErr_Format(PyExc_ValueError, "size 1..%d and exp_degree 1..%d", MAX_S, MAX_E);
+        return -1;
+    }
+    int nh = s + ne, e1 = ne + 1;
+    Py_ssize_t sizes[16] = {(Py_ssize_t)s * (nh + s), s * s, s * s, s * s, s, s * s, s * s, s,
+                            s * s, s * s, s * s, s * s, s * s, (Py_ssize_t)s * e1 * nh, e1, s * s};
+    Py_ssize_t total = 0;
+    for (int k = 0; k < 16; k++) total += sizes[k];
+    free(self->mem);
+    self->mem = malloc((size_t)total * sizeof(double));
+    if (!self->mem) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    double **dst[16] = {&self->fast, &self->poly, &self->deriv, &self->coll, &self->nodes,
+                        &self->left, &self->right, &self->tail_peak, &self->binom, &self->beta0,
+                        &self->taylor0, &self->tail_shift, &self->tail_to_bern, &self->product,
+                        &self->exp_nodes, &self->to_bern};
+    double *p = self->mem;
+    for (int k = 0; k < 16; k++) {
+        *dst[k] = p;
+        if (copy_in(m[k], p, sizes[k], names[6 + k]) < 0) return -1;
+        p += sizes[k];
+    }
+    self->s = s, self->ne = ne, self->nh = nh, self->max_ref = max_ref;
+    self->lam = lam, self->horizon = horizon, self->ratio = ratio;
+    return 0;
+}
+
+/* y = x @ M for a row x (len k) and M (k, n) row-major. */
+static inline void vecmat(const double *x, const double *M, int k, int n, double *y) {
+    for (int j = 0; j < n; j++) y[j] = 0.0;
+    for (int i = 0; i < k; i++) {
+        double xi = x[i];
+        const double *row = M + (Py_ssize_t)i * n;
+        for (int j = 0; j < n; j++) y[j] += xi * row[j];
+    }
+}
+
+/* P(t) by Horner for increasing-power coefficients mono[0..s-1]. */
+static inline double horner(const double *mono, int s, double t) {
+    double v = mono[s - 1];
+    for (int k = s - 2; k >= 0; k--) v = v * t + mono[k];
+    return v;
+}
+
+/* Taylor coefficients at `a` of Σ mono_j t^j: out_k = Σ_j mono_j C(j,k) a^(j-k). */
+static void taylor_at(const Kernel *K, const double *mono, double a, double *out) {
+    int s = K->s;
+    double pw[MAX_S];
+    pw[0] = 1.0;
+    for (int k = 1; k < s; k++) pw[k] = pow(a, (double)k); /* numpy's a ** lag */
+    for (int k = 0; k < s; k++) {
+        double acc = 0.0;
+        for (int j = k; j < s; j++) acc += mono[j] * (K->binom[j * s + k] * pw[j - k]);
+        out[k] = acc;
+    }
+}
+
+/* One row's unrefined hull over [0, T] and tail bound over [T, ∞). */
+static inline int hull_row(const Kernel *K, const double *c, double lo, double hi) {
+    int s = K->s, nh = K->nh, w = nh + s;
+    double y[MAX_S + MAX_S + MAX_E];
+    vecmat(c, K->fast, s, w, y);
+    for (int j = 0; j < nh; j++)
+        if (!(y[j] >= lo && y[j] <= hi)) return 0;
+    double neg = 0.0, pos = 0.0;
+    for (int j = nh; j < w; j++) {
+        if (y[j] < 0.0) neg += y[j];
+        else pos += y[j];
+    }
+    /* numpy sums min(tail, 0) and max(tail, 0): the same terms, zeros add nothing */
+    return neg >= lo && pos <= hi;
+}
+
+/* hull(coefficients (R, s), lower (R,), upper (R,), ok (R,) bytes) -> rows not proven */
+static PyObject *Kernel_hull(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) return PyErr_Format(PyExc_TypeError, "hull: 4 arguments");
+    Buf c, lo, hi, ok;
+    if (get(args[0], &c, 'd', -1, 0, "coefficients") < 0) return NULL;
+    Py_ssize_t R = N(&c) / self->s;
+    if (get(args[1], &lo, 'd', R, 0, "lower") < 0) goto e1;
+    if (get(args[2], &hi, 'd', R, 0, "upper") < 0) goto e2;
+    if (get(args[3], &ok, 'b', R, 1, "ok") < 0) goto e3;
+    Py_ssize_t open = 0;
+    unsigned char *o = (unsigned char *)ok.view.buf;
+    for (Py_ssize_t r = 0; r < R; r++) {
+        o[r] = (unsigned char)hull_row(self, D(&c) + r * self->s, D(&lo)[r], D(&hi)[r]);
+        open += !o[r];
+    }
+    release(&ok), release(&hi), release(&lo), release(&c);
+    return PyLong_FromSsize_t(open);
+e3:
+    release(&hi);
+e2:
+    release(&lo);
+e1:
+    release(&c);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- stationary points --- */
+
+/* Roots of the monic z^d + a[d-1] z^(d-1) + … + a[0] (Aberth–Ehrlich), as (re, im) pairs.
+ * Real arithmetic throughout: C99's complex division and cabs (Smith's algorithm, hypot) cost
+ * several times more and their overflow care is not needed at these magnitudes.
+ * Returns 0, or -1 when it did not converge (the caller then takes numpy's eigenvalues). */
+static int monic_roots(const double *a, int d, double *zr, double *zi) {
+    if (d == 1) {
+        zr[0] = -a[0], zi[0] = 0.0;
+        return 0;
+    }
+    /* Start on a circle of the Cauchy radius's scale, rotated off the real axis. */
+    double radius = 0.0;
+    for (int k = 0; k < d; k++) {
+        double r = pow(fabs(a[k]), 1.0 / (double)(d - k));
+        if (r > radius) radius = r;
+    }
+    if (radius == 0.0) {
+        for (int k = 0; k < d; k++) zr[k] = zi[k] = 0.0;
+        return 0;
+    }
+    for (int k = 0; k < d; k++) {
+        double angle = 2.0 * M_PI * k / d + 0.4;
+        zr[k] = radius * cos(angle), zi[k] = radius * sin(angle);
+    }
+    /* A root is done when p(z) is at the rounding level of its own evaluation (backward
+     * error ≤ 8 eps Σ|a_k||z|^k) or its step is below eps |z|. */
+    int done[MAX_S] = {0}, left = d;
+    const double eps2 = DBL_EPSILON * DBL_EPSILON;
+    for (int it = 0; it < 500 && left; it++) {
+        for (int i = 0; i < d; i++) {
+            if (done[i]) continue;
+            double xr = zr[i], xi = zi[i];
+            double pr = 1.0, pi = 0.0, dr = 0.0, di = 0.0, bound = 1.0;
+            double az = sqrt(xr * xr + xi * xi);
+            for (int k = d - 1; k >= 0; k--) {
+                double t = dr * xr - di * xi + pr; /* dp = dp z + p */
+                di = dr * xi + di * xr + pi, dr = t;
+                t = pr * xr - pi * xi + a[k]; /* p = p z + a_k */
+                pi = pr * xi + pi * xr, pr = t;
+                bound = bound * az + fabs(a[k]);
+            }
+            double bnd = 8.0 * DBL_EPSILON * bound;
+            if (pr * pr + pi * pi <= bnd * bnd) {
+                done[i] = 1, left--;
+                continue;
+            }
+            double den = dr * dr + di * di; /* ratio = p / dp */
+            if (den == 0.0) return -1;
+            double rr = (pr * dr + pi * di) / den, ri = (pi * dr - pr * di) / den;
+            double sr = 0.0, si = 0.0; /* sum = Σ 1 / (z_i − z_j) */
+            for (int j = 0; j < d; j++) {
+                if (j == i) continue;
+                double ur = xr - zr[j], ui = xi - zi[j], uu = ur * ur + ui * ui;
+                if (uu == 0.0) return -1;
+                sr += ur / uu, si -= ui / uu;
+            }
+            double qr = 1.0 - (rr * sr - ri * si), qi = -(rr * si + ri * sr);
+            double qq = qr * qr + qi * qi; /* w = ratio / (1 − ratio·sum) */
+            if (qq == 0.0) return -1;
+            double wr = (rr * qr + ri * qi) / qq, wi = (ri * qr - rr * qi) / qq;
+            zr[i] = xr - wr, zi[i] = xi - wi;
+            if (wr * wr + wi * wi <= eps2 * (zr[i] * zr[i] + zi[i] * zi[i])) done[i] = 1, left--;
+        }
+    }
+    if (left) return -1;
+    for (int i = 0; i < d; i++) {
+        for (int step = 0; step < 2; step++) { /* Newton's polish, z -= p / p' */
+            double xr = zr[i], xi = zi[i], pr = 1.0, pi = 0.0, dr = 0.0, di = 0.0;
+            for (int k = d - 1; k >= 0; k--) {
+                double t = dr * xr - di * xi + pr;
+                di = dr * xi + di * xr + pi, dr = t;
+                t = pr * xr - pi * xi + a[k];
+                pi = pr * xi + pi * xr, pr = t;
+            }
+            double den = dr * dr + di * di;
+            if (den == 0.0 || (pr == 0.0 && pi == 0.0)) break;
+            zr[i] = xr - (pr * dr + pi * di) / den, zi[i] = xi - (pi * dr - pr * di) / den;
+        }
+        if (!isfinite(zr[i]) || !isfinite(zi[i])) return -1;
+    }
+    return 0;
+}
+
+/* Candidates of one row (t[0] = 0, then the real parts of the roots of P' − λP, clipped at 0;
+ * none past 700/λ) and the row's values there; mono gets P's power coefficients.
+ * Returns -1 for a row whose leading coefficient is negligible (numpy decides it). */
+static int candidates_row(const Kernel *K, const double *c, double *mono, double *t, double *f) {
+    int s = K->s;
+    double lam = K->lam;
+    vecmat(c, K->poly, s, s, mono);
+    t[0] = 0.0;
+    if (s > 1) {
+        double q[MAX_S], scale = 0.0;
+        for (int k = 0; k < s; k++) q[k] = -lam * mono[k];
+        for (int k = 0; k < s - 1; k++) q[k] += mono[k + 1] * (double)(k + 1);
+        for (int k = 0; k < s; k++)
+            if (fabs(q[k]) > scale) scale = fabs(q[k]);
+        double lead = q[s - 1];
+        if (!(fabs(lead) > 1e-12 * scale)) return -1;
+        double a[MAX_S], zr[MAX_S], zi[MAX_S];
+        for (int k = 0; k < s - 1; k++) a[k] = q[k] / lead;
+        if (monic_roots(a, s - 1, zr, zi) < 0) return -1;
+        double limit = 700.0 / lam;
+        for (int k = 1; k < s; k++) {
+            double r = zr[k - 1];
+            r = r > 0.0 ? r : 0.0;
+            t[k] = r <= limit ? r : 0.0;
+        }
+    }
+    for (int k = 0; k < s; k++) f[k] = horner(mono, s, t[k]) * exp(-lam * t[k]);
+    return 0;
+}
+
+/* candidates(coefficients (R, s), t out (R, s), f out (R, s)) -> True, or False when a row
+ * needs numpy's general root finder (nothing useful is written then) */
+static PyObject *Kernel_candidates(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) return PyErr_Format(PyExc_TypeError, "candidates: 3 arguments");
+    Buf c, t, f;
+    if (get(args[0], &c, 'd', -1, 0, "coefficients") < 0) return NULL;
+    Py_ssize_t n = N(&c);
+    if (get(args[1], &t, 'd', n, 1, "t") < 0) goto e1;
+    if (get(args[2], &f, 'd', n, 1, "f") < 0) goto e2;
+    int s = self->s, ok = 1;
+    double mono[MAX_S];
+    for (Py_ssize_t r = 0; r < n / s && ok; r++)
+        ok = candidates_row(self, D(&c) + r * s, mono, D(&t) + r * s, D(&f) + r * s) == 0;
+    release(&f), release(&t), release(&c);
+    return PyBool_FromLong(ok);
+e2:
+    release(&t);
+e1:
+    release(&c);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- monotone test ------- */
+
+static int monotone_row(const Kernel *K, const double *c, const double *times,
+                        const double *values, double lo, double hi) {
+    int s = K->s;
+    double lam = K->lam;
+    double kt[MAX_S] = {0}, kf[MAX_S] = {0};
+    for (int k = 0; k < s; k++) kt[k] = times[k], kf[k] = values[k];
+    for (int i = 1; i < s; i++) { /* insertion sort by time (ties have equal values) */
+        double vt = kt[i], vf = kf[i];
+        int j = i - 1;
+        for (; j >= 0 && kt[j] > vt; j--) kt[j + 1] = kt[j], kf[j + 1] = kf[j];
+        kt[j + 1] = vt, kf[j + 1] = vf;
+    }
+    double end = kt[s - 1] > K->horizon ? kt[s - 1] : K->horizon;
+    double mono[MAX_S] = {0}, taylor[MAX_S];
+    vecmat(c, K->poly, s, s, mono);
+    taylor_at(K, mono, end, taylor);
+    double f_end = taylor[0] * exp(-lam * end);
+    int ok = 1;
+    for (int p = 0; p < s; p++) {
+        double a = kt[p], b = p + 1 < s ? kt[p + 1] : end;
+        double fa = kf[p], fb = p + 1 < s ? kf[p + 1] : f_end;
+        double h = b - a, vals[MAX_S], beta[MAX_S], hq[MAX_S];
+        for (int k = 0; k < s; k++) vals[k] = horner(mono, s, a + h * K->nodes[k]);
+        vecmat(vals, K->coll, s, s, beta);
+        vecmat(beta, K->deriv, s, s, hq);
+        double mx = -INFINITY, mn = INFINITY;
+        for (int k = 0; k < s; k++) {
+            hq[k] -= (lam * h) * beta[k];
+            if (hq[k] > mx) mx = hq[k];
+            if (hq[k] < mn) mn = hq[k];
+        }
+        double decay = exp(-lam * a);
+        double rise = (mx > 0.0 ? mx : 0.0) * decay, fall = (-mn > 0.0 ? -mn : 0.0) * decay;
+        double top = fmin(fa + rise, fb + fall), bottom = fmax(fa - fall, fb - rise);
+        if (!(top <= hi && bottom >= lo)) ok = 0;
+    }
+    if (!(f_end <= hi && f_end >= lo)) ok = 0;
+    if (!ok) return 0;
+    int nonneg = 1, nonpos = 1;
+    for (int k = 0; k < s; k++) {
+        double d = -lam * taylor[k] + (k + 1 < s ? taylor[k + 1] * (double)(k + 1) : 0.0);
+        if (!(d >= 0.0)) nonneg = 0;
+        if (!(d <= 0.0)) nonpos = 0;
+    }
+    if (nonneg || nonpos) return 1;
+    double neg = 0.0, pos = 0.0, decay = exp(-lam * end);
+    for (int k = 0; k < s; k++) {
+        double v = taylor[k] * K->tail_peak[k] * decay;
+        if (v < 0.0) neg += v;
+        else pos += v;
+    }
+    return neg >= lo && pos <= hi;
+}
+
+/* monotone(coefficients, times, values (R, s), lower, upper (R,), ok out (R,) bytes) */
+static PyObject *Kernel_monotone(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) return PyErr_Format(PyExc_TypeError, "monotone: 6 arguments");
+    Buf b[6];
+    const char *names[6] = {"coefficients", "times", "values", "lower", "upper", "ok"};
+    int got = 0, s = self->s;
+    Py_ssize_t R = -1;
+    for (; got < 6; got++) {
+        Py_ssize_t n = got == 0 ? -1 : (got < 3 ? R * s : R);
+        if (get(args[got], &b[got], got == 5 ? 'b' : 'd', n, got == 5, names[got]) < 0) break;
+        if (got == 0) R = N(&b[0]) / s;
+    }
+    if (got < 6) {
+        while (got-- > 0) release(&b[got]);
+        return NULL;
+    }
+    unsigned char *ok = (unsigned char *)b[5].view.buf;
+    for (Py_ssize_t r = 0; r < R; r++)
+        ok[r] = (unsigned char)monotone_row(self, D(&b[0]) + r * s, D(&b[1]) + r * s,
+                                            D(&b[2]) + r * s, D(&b[3])[r], D(&b[4])[r]);
+    for (int k = 5; k >= 0; k--) release(&b[k]);
+    Py_RETURN_NONE;
+}
+
+/* ---------------------------------------------------------------- the exact check ----- */
+
+/* check(coefficients (n_c, s), lower, upper, qp_lower, qp_upper (n_c,), new out (n_c s),
+ *       breakpoints out (n_c, s)) -> (code, n_new, found)
+ * Problem._check up to the refinement: code 0 proven by the hull; 1 a row passes a true
+ * bound at a stationary point (found: ((row, t), …) at each bad row's worst excess); 2 proven
+ * by the monotone test; 3 refinement needed (found: the open rows; breakpoints holds the
+ * candidates of the rows the hull did not prove, 0 elsewhere); -1 a row needs numpy's root
+ * finder (nothing else done). new[:n_new]: the candidates, increasing, at which a row passes
+ * the QP's bounds, one of each run closer than 1e-9 s. */
+static PyObject *Kernel_check(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) return PyErr_Format(PyExc_TypeError, "check: 7 arguments");
+    Buf b[7];
+    const char *names[7] = {"coefficients", "lower", "upper", "qp_lower", "qp_upper", "new",
+                            "breakpoints"};
+    int got = 0, s = self->s;
+    Py_ssize_t R = -1;
+    for (; got < 7; got++) {
+        Py_ssize_t n = got == 0 ? -1 : (got < 5 ? R : R * s);
+        if (get(args[got], &b[got], 'd', n, got >= 5, names[got]) < 0) break;
+        if (got == 0) R = N(&b[0]) / s;
+    }
+    if (got < 7) {
+        while (got-- > 0) release(&b[got]);
+        return NULL;
+    }
+    const double *c = D(&b[0]), *lo = D(&b[1]), *hi = D(&b[2]), *qlo = D(&b[3]),
+                 *qhi = D(&b[4]);
+    double *nw = D(&b[5]), *bp = D(&b[6]);
+    PyObject *found = NULL, *result = NULL;
+    unsigned char *state = calloc((size_t)R + 1, 1); /* 1 hull-open, 2 bad, 3 monotone-open */
+    double *t = malloc(sizeof(double) * (size_t)(R * s + 1));
+    double *f = malloc(sizeof(double) * (size_t)(R * s + 1));
+    if (!state || !t || !f) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    memset(bp, 0, sizeof(double) * (size_t)(R * s));
+    Py_ssize_t n_open = 0, n_new = 0, n_bad = 0, n_mono_open = 0;
+    double mono[MAX_S];
+    for (Py_ssize_t r = 0; r < R; r++)
+        if (!hull_row(self, c + r * s, lo[r], hi[r])) state[r] = 1, n_open++;
+    int code = 0;
+    if (n_open) {
+        for (Py_ssize_t r = 0; r < R; r++) {
+            if (!state[r]) continue;
+            if (candidates_row(self, c + r * s, mono, t + r * s, f + r * s) < 0) {
+                code = -1;
+                break;
+            }
+        }
+    }
+    if (code == 0 && n_open) {
+        for (Py_ssize_t r = 0; r < R; r++) {
+            if (!state[r]) continue;
+            double worst = -INFINITY;
+            for (int k = 0; k < s; k++) {
+                double v = f[r * s + k];
+                if (v > qhi[r] || v < qlo[r]) { /* insertion into the sorted list */
+                    double x = t[r * s + k];
+                    Py_ssize_t j = n_new;
+                    for (; j > 0 && nw[j - 1] > x; j--) nw[j] = nw[j - 1];
+                    nw[j] = x, n_new++;
+                }
+                double excess = fmax(v - hi[r], lo[r] - v);
+                if (excess > worst) worst = excess;
+            }
+            if (worst > 0.0) state[r] = 2, n_bad++;
+        }
+        if (n_bad) {
+            code = 1;
+            found = PyTuple_New(n_bad);
+            if (!found) goto done;
+            Py_ssize_t i = 0;
+            for (Py_ssize_t r = 0; r < R; r++) {
+                if (state[r] != 2) continue;
+                int arg = 0;
+                double best = -INFINITY;
+                for (int k = 0; k < s; k++) {
+                    double v = f[r * s + k], excess = fmax(v - hi[r], lo[r] - v);
+                    if (excess > best) best = excess, arg = k; /* first maximum, as argmax */
+                }
+                PyObject *pair = Py_BuildValue("(nd)", r, t[r * s + arg]);
+                if (!pair) goto done;
+                PyTuple_SET_ITEM(found, i++, pair);
+            }
+        } else {
+            for (Py_ssize_t r = 0; r < R; r++) {
+                if (!state[r]) continue;
+                memcpy(bp + r * s, t + r * s, sizeof(double) * (size_t)s);
+                if (!monotone_row(self, c + r * s, t + r * s, f + r * s, lo[r], hi[r]))
+                    state[r] = 3, n_mono_open++;
+            }
+            code = n_mono_open ? 3 : 2;
+            if (code == 3) {
+                found = PyTuple_New(n_mono_open);
+                if (!found) goto done;
+                Py_ssize_t i = 0;
+                for (Py_ssize_t r = 0; r < R; r++)
+                    if (state[r] == 3) PyTuple_SET_ITEM(found, i++, PyLong_FromSsize_t(r));
+            }
+        }
+    }
+    if (n_new > 1) { /* one instant of each cluster closer than 1e-9 s, as Problem._check_py */
+        Py_ssize_t kept = 1;
+        for (Py_ssize_t i = 1; i < n_new; i++)
+            if (nw[i] - nw[i - 1] > 1e-9) nw[kept++] = nw[i];
+        n_new = kept;
+    }
+    if (!found) found = PyTuple_New(0);
+    if (found) result = Py_BuildValue("(inO)", code, code < 0 ? 0 : n_new, found);
+done:
+    Py_XDECREF(found);
+    free(state), free(t), free(f);
+    for (int k = 6; k >= 0; k--) release(&b[k]);
+    return result;
+}
+
+/* ---------------------------------------------------------------- refinement ---------- */
+
+typedef struct { /* a level's pieces: finite [a, b] with β, or tails [a, ∞) with Taylor */
+    Py_ssize_t n, cap;
+    Py_ssize_t *row;
+    double *a, *b, *coef; /* coef: s per piece */
+} Pieces;
+
+static int reserve(Pieces *p, Py_ssize_t n, int s) {
+    if (n <= p->cap) return 0;
+    Py_ssize_t cap = n > 2 * p->cap ? n : 2 * p->cap;
+    Py_ssize_t *row = realloc(p->row, sizeof(Py_ssize_t) * (size_t)cap);
+    if (row) p->row = row;
+    double *a = realloc(p->a, sizeof(double) * (size_t)cap);
+    if (a) p->a = a;
+    double *b = realloc(p->b, sizeof(double) * (size_t)cap);
+    if (b) p->b = b;
+    double *coef = realloc(p->coef, sizeof(double) * (size_t)(cap * s));
+    if (coef) p->coef = coef;
+    if (!row || !a || !b || !coef) return -1;
+    p->cap = cap;
+    return 0;
+}
+
+static void drop(Pieces *p) { free(p->row), free(p->a), free(p->b), free(p->coef); }
+
+static int push(Pieces *p, int s, Py_ssize_t row, double a, double b, const double *coef) {
+    if (reserve(p, p->n + 1, s) < 0) return -1;
+    p->row[p->n] = row, p->a[p->n] = a, p->b[p->n] = b;
+    memcpy(p->coef + p->n * s, coef, sizeof(double) * (size_t)s);
+    p->n++;
+    return 0;
+}
+
+static PyObject *sorted_pairs(const unsigned char *flag, const double *at, Py_ssize_t n) {
+    Py_ssize_t k = 0;
+    for (Py_ssize_t r = 0; r < n; r++) k += flag[r] != 0;
+    PyObject *out = PyTuple_New(k);
+    if (!out) return NULL;
+    for (Py_ssize_t r = 0, i = 0; r < n; r++) {
+        if (!flag[r]) continue;
+        PyObject *item = at ? Py_BuildValue("(nd)", r, at[r]) : PyLong_FromSsize_t(r);
+        if (!item) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, i++, item);
+    }
+    return out;
+}
+
+/* refine(coefficients (R, s), lower, upper (R,), rows (k,) ints, breakpoints (R, s) or None)
+ * -> (satisfied: 1 / 0 / -1 undecided, violations ((row, t), …), undecided (row, …), splits)
+ * CertificateKernel.refine, level by level, the pieces of a level in the same order. */
+static PyObject *Kernel_refine(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) return PyErr_Format(PyExc_TypeError, "refine: 5 arguments");
+    int s = self->s, ne = self->ne, nh = self->nh, e1 = ne + 1;
+    double lam = self->lam, r_split = self->ratio, T = self->horizon;
+    Buf c, lo, hi, rows, bp;
+    PyObject *result = NULL;
+    bp.held = 0;
+    if (get(args[0], &c, 'd', -1, 0, "coefficients") < 0) return NULL;
+    Py_ssize_t R = N(&c) / s;
+    if (get(args[1], &lo, 'd', R, 0, "lower") < 0) goto e1;
+    if (get(args[2], &hi, 'd', R, 0, "upper") < 0) goto e2;
+    if (get(args[3], &rows, 'i', -1, 0, "rows") < 0) goto e3;
+    if (args[4] != Py_None && get(args[4], &bp, 'd', R * s, 0, "breakpoints") < 0) goto e4;
+    Pieces fin = {0}, tail = {0}, nfin = {0}, ntail = {0};
+    unsigned char *violated = calloc((size_t)R + 1, 2);
+    unsigned char *undecided = violated ? violated + R + 1 : NULL;
+    double *vt = malloc(sizeof(double) * (size_t)(R + 1));
+    unsigned char *open_f = NULL, *open_t = NULL;
+    if (!violated || !vt) goto nomem;
+    Py_ssize_t nrows = N(&rows), splits = 0, n_violated = 0;
+    const double *lov = D(&lo), *hiv = D(&hi);
+    double mono[MAX_S], tmp[MAX_S], tay[MAX_S];
+    for (Py_ssize_t i = 0; i < nrows; i++) { /* the first partition */
+        Py_ssize_t row = IX(&rows, i);
+        if (row < 0 || row >= R) {
+            PyErr_SetString(PyExc_IndexError, "refine: row out of range");
+            goto fail;
+        }
+        const double *cr = D(&c) + row * s;
+        if (!bp.held) {
+            vecmat(cr, self->beta0, s, s, tmp);
+            if (push(&fin, s, row, 0.0, T, tmp) < 0) goto nomem;
+            vecmat(cr, self->taylor0, s, s, tmp);
+            if (push(&tail, s, row, T, INFINITY, tmp) < 0) goto nomem;
+            continue;
+        }
+        vecmat(cr, self->poly, s, s, mono);
+        double knots[MAX_S + 2];
+        const double *br = D(&bp) + row * s;
+        double end = T;
+        knots[0] = 0.0;
+        for (int k = 0; k < s; k++) {
+            knots[k + 1] = br[k] > 0.0 ? br[k] : 0.0;
+            if (knots[k + 1] > end) end = knots[k + 1];
+        }
+        knots[s + 1] = end;
+        for (int i2 = 1; i2 < s + 2; i2++) { /* sort */
+            double v = knots[i2];
+            int j = i2 - 1;
+            for (; j >= 0 && knots[j] > v; j--) knots[j + 1] = knots[j];
+            knots[j + 1] = v;
+        }
+        for (int p = 0; p < s + 1; p++) {
+            double a = knots[p], b = knots[p + 1], h = b - a;
+            taylor_at(self, mono, a, tay);
+            for (int k = 0; k < s; k++) tay[k] *= pow(h, (double)k);
+            double beta[MAX_S];
+            vecmat(tay, self->to_bern, s, s, beta); /* (shifted · h^k) in Bernstein form */
+            if (push(&fin, s, row, a, b, beta) < 0) goto nomem;
+        }
+        taylor_at(self, mono, end, tay);
+        if (push(&tail, s, row, end, INFINITY, tay) < 0) goto nomem;
+    }
+    for (int depth = 0; depth <= self->max_ref; depth++) {
+        if (fin.n == 0 && tail.n == 0) break;
+        free(open_f), free(open_t);
+        open_f = calloc((size_t)fin.n + 1, 1), open_t = calloc((size_t)tail.n + 1, 1);
+        if (!open_f || !open_t) goto nomem;
+        for (Py_ssize_t i = 0; i < fin.n; i++) {
+            Py_ssize_t row = fin.row[i];
+            double a = fin.a[i], b = fin.b[i], lo_r = lov[row], hi_r = hiv[row];
+            const double *beta = fin.coef + i * s;
+            double ex[MAX_E + 1], g[MAX_S * (MAX_E + 1)], gamma[MAX_S + MAX_E], hq[MAX_S];
+            for (int j = 0; j < e1; j++) ex[j] = exp(-lam * (a + (b - a) * self->exp_nodes[j]));
+            for (int k = 0; k < s; k++)
+                for (int j = 0; j < e1; j++) g[k * e1 + j] = beta[k] * ex[j];
+            vecmat(g, self->product, s * e1, nh, gamma);
+            int any_out = 0;
+            int out0 = !(gamma[0] >= lo_r && gamma[0] <= hi_r);
+            int outl = !(gamma[nh - 1] >= lo_r && gamma[nh - 1] <= hi_r);
+            for (int k = 0; k < nh; k++) any_out |= !(gamma[k] >= lo_r && gamma[k] <= hi_r);
+            int bad = out0 || outl;
+            vecmat(beta, self->deriv, s, s, hq);
+            double mx = -INFINITY, mn = INFINITY;
+            for (int k = 0; k < s; k++) {
+                hq[k] -= (lam * (b - a)) * beta[k];
+                if (hq[k] > mx) mx = hq[k];
+                if (hq[k] < mn) mn = hq[k];
+            }
+            double rise = (mx > 0.0 ? mx : 0.0) * ex[0], fall = (-mn > 0.0 ? -mn : 0.0) * ex[0];
+            double fa = gamma[0], fb = gamma[nh - 1];
+            double top = fmin(fa + rise, fb + fall), bottom = fmax(fa - fall, fb - rise);
+            int proven = top <= hi_r && bottom >= lo_r;
+            open_f[i] = (unsigned char)(any_out && !bad && !proven);
+            if (bad && !violated[row]) violated[row] = 1, vt[row] = out0 ? a : b, n_violated++;
+        }
+        for (Py_ssize_t i = 0; i < tail.n; i++) {
+            Py_ssize_t row = tail.row[i];
+            double lo_r = lov[row], hi_r = hiv[row], decay = exp(-lam * tail.a[i]);
+            double neg = 0.0, pos = 0.0, ft = 0.0;
+            for (int k = 0; k < s; k++) {
+                double v = tail.coef[i * s + k] * self->tail_peak[k] * decay;
+                if (k == 0) ft = v;
+                if (v < 0.0) neg += v;
+                else pos += v;
+            }
+            int bad = ft < lo_r || ft > hi_r;
+            if (bad && !violated[row]) violated[row] = 1, vt[row] = tail.a[i], n_violated++;
+            open_t[i] = (unsigned char)(!(neg >= lo_r && pos <= hi_r) && !bad);
+        }
+        if (n_violated) {
+            for (Py_ssize_t i = 0; i < fin.n; i++) open_f[i] &= !violated[fin.row[i]];
+            for (Py_ssize_t i = 0; i < tail.n; i++) open_t[i] &= !violated[tail.row[i]];
+        }
+        if (depth == self->max_ref) {
+            for (Py_ssize_t i = 0; i < fin.n; i++)
+                if (open_f[i]) undecided[fin.row[i]] = 1;
+            for (Py_ssize_t i = 0; i < tail.n; i++)
+                if (open_t[i]) undecided[tail.row[i]] = 1;
+            break;
+        }
+        nfin.n = ntail.n = 0;
+        for (int side = 0; side < 2; side++) { /* all left halves, then all right halves */
+            for (Py_ssize_t i = 0; i < fin.n; i++) {
+                if (!open_f[i]) continue;
+                if (side == 0) splits++;
+                double a = fin.a[i], b = fin.b[i], mid = a + r_split * (b - a);
+                vecmat(fin.coef + i * s, side ? self->right : self->left, s, s, tmp);
+                if (push(&nfin, s, fin.row[i], side ? mid : a, side ? b : mid, tmp) < 0)
+                    goto nomem;
+            }
+        }
+        for (Py_ssize_t i = 0; i < tail.n; i++) {
+            if (!open_t[i]) continue;
+            splits++;
+            const double *ty = tail.coef + i * s;
+            double a = tail.a[i];
+            vecmat(ty, self->tail_to_bern, s, s, tmp);
+            if (push(&nfin, s, tail.row[i], a, a + T, tmp) < 0) goto nomem;
+            vecmat(ty, self->tail_shift, s, s, tmp);
+            if (push(&ntail, s, tail.row[i], a + T, INFINITY, tmp) < 0) goto nomem;
+        }
+        Pieces swap = fin;
+        fin = nfin, nfin = swap;
+        swap = tail, tail = ntail, ntail = swap;
+    }
+    {
+        int any_undecided = 0;
+        for (Py_ssize_t r = 0; r < R; r++) any_undecided |= undecided[r];
+        int satisfied = n_violated ? 0 : (any_undecided ? -1 : 1);
+        PyObject *v = sorted_pairs(violated, vt, R);
+        PyObject *u = v ? sorted_pairs(undecided, NULL, R) : NULL;
+        if (v && u) result = Py_BuildValue("(iOOn)", satisfied, v, u, splits);
+        Py_XDECREF(v);
+        Py_XDECREF(u);
+    }
+    goto fail;
+nomem:
+    PyErr_NoMemory();
+fail:
+    drop(&fin), drop(&tail), drop(&nfin), drop(&ntail);
+    free(open_f), free(open_t), free(violated), free(vt);
+    release(&bp);
+e4:
+    release(&rows);
+e3:
+    release(&hi);
+e2:
+    release(&lo);
+e1:
+    release(&c);
+    return result;
+}
+
+static PyMethodDef Kernel_methods[] = {
+    {"hull", (PyCFunction)(void (*)(void))Kernel_hull, METH_FASTCALL, "unrefined hull test"},
+    {"candidates", (PyCFunction)(void (*)(void))Kernel_candidates, METH_FASTCALL,
+     "stationary points and values"},
+    {"monotone", (PyCFunction)(void (*)(void))Kernel_monotone, METH_FASTCALL,
+     "derivative test on the stationary partition"},
+    {"check", (PyCFunction)(void (*)(void))Kernel_check, METH_FASTCALL,
+     "Problem._check up to the refinement"},
+    {"refine", (PyCFunction)(void (*)(void))Kernel_refine, METH_FASTCALL,
+     "de Casteljau refinement"},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject KernelType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "mpc._kernels.Kernel",
+    .tp_basicsize = sizeof(Kernel),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The certificate's matrices for one basis (built by mpc.CertificateKernel)",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Kernel_init,
+    .tp_dealloc = (destructor)Kernel_dealloc,
+    .tp_methods = Kernel_methods,
+};
+
+/* ---------------------------------------------------------------- the problem's maps --- */
+
+/* Problem (6)'s constant maps, transposed so that every product is a sum of scaled rows
+ * (each output's terms are still added in index order, and the compiler can vectorise). */
+typedef struct {
+    PyObject_HEAD
+    int n, m, nc, s, nf;  /* states, inputs, constraint rows, basis size, free unknowns */
+    double lam;
+    double *mem;
+    double *KFt;          /* (n, nc s): the unconstrained trajectory's rows, per state */
+    double *KNt;          /* (nf, nc s): their change per free unknown */
+    double *KNbt;         /* (s, nc nf): K N by τ-coefficient, for the QP rows */
+    double *Ft, *Nt;      /* (n, ne), (nf, ne): η = F x + N ξ, ne = (n + m) s */
+    double *P;            /* (n, n): P_s */
+    double *tau_mono;     /* (s, s) */
+    double *tau0;         /* (s,) */
+    Py_ssize_t ne;
+} Solver;
+
+static void Solver_dealloc(Solver *self) {
+    free(self->mem);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* Solver(KF (nc s, n), KN (nc s, nf), KN_by_tau (s, nc nf), F (ne, n), N (ne, nf), P_s (n, n),
+ *        tau_mono (s, s), tau0 (s,), decay, n_states, n_inputs, n_constraints, s, n_free) */
+static int Solver_init(Solver *self, PyObject *args, PyObject *kw) {
+    PyObject *KF, *KN, *KNb, *F, *Nn, *P, *mono, *tau0;
+    double lam;
+    int n, m, nc, s, nf;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOdiiiii", &KF, &KN, &KNb, &F, &Nn, &P, &mono, &tau0,
+                          &lam, &n, &m, &nc, &s, &nf))
+        return -1;
+    if (n < 1 || m < 1 || nc < 0 || s < 1 || s > MAX_S || nf < 0) {
+        PyErr_SetString(PyExc_ValueError, "Solver: bad dimensions");
+        return -1;
+    }
+    Py_ssize_t rows = (Py_ssize_t)nc * s, ne = (Py_ssize_t)(n + m) * s;
+    Py_ssize_t total = n * rows + nf * rows + s * (Py_ssize_t)nc * nf + n * ne + nf * ne +
+                       (Py_ssize_t)n * n + s * s + s;
+    free(self->mem);
+    self->mem = malloc(sizeof(double) * (size_t)(total + 1));
+    if (!self->mem) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    double *q = self->mem;
+    self->KFt = q, q += n * rows;
+    self->KNt = q, q += nf * rows;
+    self->KNbt = q, q += s * (Py_ssize_t)nc * nf;
+    self->Ft = q, q += n * ne;
+    self->Nt = q, q += nf * ne;
+    self->P = q, q += (Py_ssize_t)n * n;
+    self->tau_mono = q, q += s * s;
+    self->tau0 = q;
+    Buf b;
+    /* transposed copies of KF, KN, F, N */
+    struct { PyObject *o; double *dst; Py_ssize_t r, c; const char *name; } tr[4] = {
+        {KF, self->KFt, rows, n, "KF"}, {KN, self->KNt, rows, nf, "KN"},
+        {F, self->Ft, ne, n, "F"}, {Nn, self->Nt, ne, nf, "N"}};
+    for (int k = 0; k < 4; k++) {
+        if (get(tr[k].o, &b, 'd', tr[k].r * tr[k].c, 0, tr[k].name) < 0) return -1;
+        for (Py_ssize_t i = 0; i < tr[k].r; i++)
+            for (Py_ssize_t j = 0; j < tr[k].c; j++)
+                tr[k].dst[j * tr[k].r + i] = D(&b)[i * tr[k].c + j];
+        release(&b);
+    }
+    if (copy_in(KNb, self->KNbt, s * (Py_ssize_t)nc * nf, "KN_by_tau") < 0) return -1;
+    if (copy_in(P, self->P, (Py_ssize_t)n * n, "P_s") < 0) return -1;
+    if (copy_in(mono, self->tau_mono, s * s, "tau_mono") < 0) return -1;
+    if (copy_in(tau0, self->tau0, s, "tau0") < 0) return -1;
+    self->n = n, self->m = m, self->nc = nc, self->s = s, self->nf = nf, self->lam = lam;
+    self->ne = ne;
+    return 0;
+}
+
+/* y (r,) = Σ_j x_j Mt[j, :] (+ y's own values when accumulate) */
+static inline void combine(const double *Mt, const double *x, Py_ssize_t k, Py_ssize_t r,
+                           double *y, int accumulate) {
+    if (!accumulate)
+        for (Py_ssize_t i = 0; i < r; i++) y[i] = 0.0;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        const double xj = x[j], *row = Mt + j * r;
+        for (Py_ssize_t i = 0; i < r; i++) y[i] += xj * row[i];
+    }
+}
+
+/* base_hull(kernel, x (n,), base out (nc, s), lower, upper (nc,)) -> every row proven by the
+ * unrefined hull: the hover tick's whole certificate. */
+static PyObject *Solver_base_hull(Solver *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) return PyErr_Format(PyExc_TypeError, "base_hull: 5 arguments");
+    if (!PyObject_TypeCheck(args[0], &KernelType))
+        return PyErr_Format(PyExc_TypeError, "base_hull: a Kernel first");
+    Kernel *K = (Kernel *)args[0];
+    if (K->s != self->s) return PyErr_Format(PyExc_ValueError, "base_hull: kernel basis size");
+    Buf x, base, lo, hi;
+    Py_ssize_t rows = (Py_ssize_t)self->nc * self->s;
+    if (get(args[1], &x, 'd', self->n, 0, "x") < 0) return NULL;
+    if (get(args[2], &base, 'd', rows, 1, "base") < 0) goto h1;
+    if (get(args[3], &lo, 'd', self->nc, 0, "lower") < 0) goto h2;
+    if (get(args[4], &hi, 'd', self->nc, 0, "upper") < 0) goto h3;
+    double *b = D(&base);
+    combine(self->KFt, D(&x), self->n, rows, b, 0);
+    int all = 1;
+    for (Py_ssize_t r = 0; r < self->nc && all; r++)
+        all = hull_row(K, b + r * self->s, D(&lo)[r], D(&hi)[r]);
+    release(&hi), release(&lo), release(&base), release(&x);
+    return PyBool_FromLong(all);
+h3:
+    release(&lo);
+h2:
+    release(&base);
+h1:
+    release(&x);
+    return NULL;
+}
+
+/* eta(x (n,), xi (nf,) or None, out (ne,)): η = F x + N ξ */
+static PyObject *Solver_eta(Solver *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) return PyErr_Format(PyExc_TypeError, "eta: 3 arguments");
+    Buf x, xi, out;
+    xi.held = 0;
+    if (get(args[0], &x, 'd', self->n, 0, "x") < 0) return NULL;
+    if (get(args[2], &out, 'd', self->ne, 1, "out") < 0) goto t1;
+    if (args[1] != Py_None && get(args[1], &xi, 'd', self->nf, 0, "xi") < 0) goto t2;
+    combine(self->Ft, D(&x), self->n, self->ne, D(&out), 0);
+    if (xi.held) combine(self->Nt, D(&xi), self->nf, self->ne, D(&out), 1);
+    release(&xi), release(&out), release(&x);
+    Py_RETURN_NONE;
+t2:
+    release(&out);
+t1:
+    release(&x);
+    return NULL;
+}
+
+/* coeffs(base (nc, s), xi (nf,), out (nc, s)): the rows of the plan, base + K N ξ */
+static PyObject *Solver_coeffs(Solver *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) return PyErr_Format(PyExc_TypeError, "coeffs: 3 arguments");
+    Py_ssize_t rows = (Py_ssize_t)self->nc * self->s;
+    Buf base, xi, out;
+    if (get(args[0], &base, 'd', rows, 0, "base") < 0) return NULL;
+    if (get(args[1], &xi, 'd', self->nf, 0, "xi") < 0) goto c1;
+    if (get(args[2], &out, 'd', rows, 1, "out") < 0) goto c2;
+    double *o = D(&out);
+    combine(self->KNt, D(&xi), self->nf, rows, o, 0);
+    for (Py_ssize_t i = 0; i < rows; i++) o[i] = D(&base)[i] + o[i];
+    release(&out), release(&xi), release(&base);
+    Py_RETURN_NONE;
+c2:
+    release(&xi);
+c1:
+    release(&base);
+    return NULL;
+}
+
+/* cost(x (n,), xi (nf,) or None) -> ½ xᵀ P_s x (+ ½ ξᵀ ξ) */
+static PyObject *Solver_cost(Solver *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) return PyErr_Format(PyExc_TypeError, "cost: 2 arguments");
+    Buf x, xi;
+    xi.held = 0;
+    if (get(args[0], &x, 'd', self->n, 0, "x") < 0) return NULL;
+    if (args[1] != Py_None && get(args[1], &xi, 'd', self->nf, 0, "xi") < 0) {
+        release(&x);
+        return NULL;
+    }
+    int n = self->n;
+    const double *xv = D(&x);
+    double total = 0.0;
+    for (int i = 0; i < n; i++) {
+        double acc = 0.0;
+        for (int j = 0; j < n; j++) acc += self->P[i * n + j] * xv[j];
+        total += xv[i] * acc;
+    }
+    double cost = 0.5 * total;
+    if (xi.held) {
+        double ss = 0.0;
+        for (Py_ssize_t j = 0; j < self->nf; j++) ss += D(&xi)[j] * D(&xi)[j];
+        cost = cost + 0.5 * ss;
+    }
+    release(&xi), release(&x);
+    return PyFloat_FromDouble(cost);
+}
+
+/* first_input(eta (ne,), trim (m,), out (m,)): trim + ũ(0), ũ(0)_i = τ(0)ᵀ η_u,i */
+static PyObject *Solver_first_input(Solver *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) return PyErr_Format(PyExc_TypeError, "first_input: 3 arguments");
+    Buf eta, trim, out;
+    if (get(args[0], &eta, 'd', self->ne, 0, "eta") < 0) return NULL;
+    if (get(args[1], &trim, 'd', self->m, 0, "trim") < 0) goto f1;
+    if (get(args[2], &out, 'd', self->m, 1, "out") < 0) goto f2;
+    int s = self->s;
+    const double *eu = D(&eta) + (Py_ssize_t)self->n * s;
+    for (int i = 0; i < self->m; i++) {
+        double acc = 0.0;
+        for (int j = 0; j < s; j++) acc += eu[i * s + j] * self->tau0[j];
+        D(&out)[i] = D(&trim)[i] + acc;
+    }
+    release(&out), release(&trim), release(&eta);
+    Py_RETURN_NONE;
+f2:
+    release(&trim);
+f1:
+    release(&eta);
+    return NULL;
+}
+
+/* rows(times (N,), base (nc, s), lower, upper (nc,), G out (N nc, nf), qlo, qhi out (N nc,))
+ * rows_governed(times, base, per_unit (nc, s), lower, upper, box_lo, box_hi,
+ *               G out (N nc + 1, nf + 1), qlo, qhi out (N nc + 1,))
+ * -> whether ξ = 0 satisfies every row. Problem._sampled_rows: τ at each instant from its
+ * monomial form, G = τᵀ K N, the bounds less the unconstrained trajectory's value; with the
+ * governor one more column (the rows per unit κ̂) and the box row. */
+static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs, int gov) {
+    int want = gov ? 10 : 7;
+    if (nargs != want) return PyErr_Format(PyExc_TypeError, "rows: %d arguments", want);
+    int s = self->s, g = gov ? 1 : 0;
+    Py_ssize_t nc = self->nc, nf = self->nf;
+    double box_lo = 0.0, box_hi = 0.0;
+    if (gov) {
+        box_lo = PyFloat_AsDouble(args[5]), box_hi = PyFloat_AsDouble(args[6]);
+        if (PyErr_Occurred()) return NULL;
+    }
+    const int iG = gov ? 7 : 4, iL = gov ? 3 : 2;
+    Buf times, base, lo, hi, G, qlo, qhi, per;
+    per.held = 0;
+    PyObject *result = NULL;
+    if (get(args[0], &times, 'd', -1, 0, "times") < 0) return NULL;
+    Py_ssize_t Nt = N(&times), nrows = Nt * nc + g, cols = nf + g;
+    if (get(args[1], &base, 'd', nc * s, 0, "base") < 0) goto r1;
+    if (get(args[iL], &lo, 'd', nc, 0, "lower") < 0) goto r2;
+    if (get(args[iL + 1], &hi, 'd', nc, 0, "upper") < 0) goto r3;
+    if (get(args[iG], &G, 'd', nrows * cols, 1, "G") < 0) goto r4;
+    if (get(args[iG + 1], &qlo, 'd', nrows, 1, "qlo") < 0) goto r5;
+    if (get(args[iG + 2], &qhi, 'd', nrows, 1, "qhi") < 0) goto r6;
+    if (gov && get(args[2], &per, 'd', nc * s, 0, "per_unit") < 0) goto r7;
+    {
+        const double *tv = D(&times), *P = self->tau_mono, *bv = D(&base);
+        double *gm = D(&G), *l = D(&qlo), *u = D(&qhi);
+        int feasible = 1;
+        for (Py_ssize_t k = 0; k < Nt; k++) {
+            double t = tv[k], tau[MAX_S], pw[MAX_S], e = exp(-self->lam * t);
+            pw[0] = 1.0;
+            for (int j = 1; j < s; j++) pw[j] = pow(t, (double)j); /* numpy's times ** powers */
+            for (int i = 0; i < s; i++) {
+                double acc = 0.0;
+                for (int j = 0; j < s; j++) acc += P[i * s + j] * pw[j];
+                tau[i] = acc * e;
+            }
+            if (!gov) { /* the instant's block of G is contiguous, like a row of KN_by_tau */
+                combine(self->KNbt, tau, s, nc * nf, gm + k * nc * nf, 0);
+            } else {
+                for (Py_ssize_t r = 0; r < nc; r++) {
+                    double *gr = gm + (k * nc + r) * cols, per_r = 0.0;
+                    for (Py_ssize_t j = 0; j < nf; j++) gr[j] = 0.0;
+                    for (int i = 0; i < s; i++) {
+                        const double ti = tau[i], *kr = self->KNbt + i * nc * nf + r * nf;
+                        for (Py_ssize_t j = 0; j < nf; j++) gr[j] += ti * kr[j];
+                        per_r += D(&per)[r * s + i] * ti;
+                    }
+                    gr[nf] = per_r;
+                }
+            }
+            for (Py_ssize_t r = 0; r < nc; r++) {
+                double off = 0.0;
+                for (int i = 0; i < s; i++) off += bv[r * s + i] * tau[i];
+                double lr = D(&lo)[r] - off, ur = D(&hi)[r] - off;
+                l[k * nc + r] = lr, u[k * nc + r] = ur;
+                feasible &= lr <= 0.0 && ur >= 0.0;
+            }
+        }
+        if (gov) {
+            double *gr = gm + (nrows - 1) * cols;
+            for (Py_ssize_t j = 0; j < nf; j++) gr[j] = 0.0;
+            gr[nf] = 1.0;
+            l[nrows - 1] = box_lo, u[nrows - 1] = box_hi;
+            feasible &= box_lo <= 0.0 && box_hi >= 0.0;
+        }
+        result = PyBool_FromLong(feasible);
+    }
+    release(&per);
+r7:
+    release(&qhi);
+r6:
+    release(&qlo);
+r5:
+    release(&G);
+r4:
+    release(&hi);
+r3:
+    release(&lo);
+r2:
+    release(&base);
+r1:
+    release(&times);
+    return result;
+}
+
+static PyObject *Solver_rows(Solver *self, PyObject *const *a, Py_ssize_t n) {
+    return rows_impl(self, a, n, 0);
+}
+static PyObject *Solver_rows_governed(Solver *self, PyObject *const *a, Py_ssize_t n) {
+    return rows_impl(self, a, n, 1);
+}
+
+#define FAST(name, doc) {#name, (PyCFunction)(void (*)(void))Solver_##name, METH_FASTCALL, doc}
+static PyMethodDef Solver_methods[] = {
+    FAST(base_hull, "K F x and the hull test of every row"),
+    FAST(eta, "η = F x + N ξ"),
+    FAST(coeffs, "base + K N ξ"),
+    FAST(cost, "½ xᵀ P_s x + ½ ξᵀ ξ"),
+    FAST(first_input, "trim + ũ(0)"),
+    FAST(rows, "QP rows at instants"),
+    FAST(rows_governed, "QP rows with the governor's column and box"),
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject SolverType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "mpc._kernels.Solver",
+    .tp_basicsize = sizeof(Solver),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Problem (6)'s constant maps (built by mpc.Problem)",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Solver_init,
+    .tp_dealloc = (destructor)Solver_dealloc,
+    .tp_methods = Solver_methods,
+};
+
+/* ---------------------------------------------------------------- small helpers ------- */
+
+/* finite(a, b, …) -> every element of every array is finite */
+static PyObject *k_finite(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
+    for (Py_ssize_t k = 0; k < nargs; k++) {
+        Buf b;
+        if (get(args[k], &b, 'd', -1, 0, "array") < 0) return NULL;
+        const double *v = D(&b);
+        Py_ssize_t n = N(&b);
+        double acc = 0.0;
+        for (Py_ssize_t i = 0; i < n; i++) acc += v[i] * 0.0; /* NaN or ±inf make NaN */
+        release(&b);
+        if (acc != 0.0) Py_RETURN_FALSE;
+    }
+    Py_RETURN_TRUE;
+}
+
+/* equal(a, b) -> same length and every element equal (NaN is not equal) */
+static PyObject *k_equal(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) return PyErr_Format(PyExc_TypeError, "equal: 2 arguments");
+    Buf a, b;
+    if (get(args[0], &a, 'd', -1, 0, "a") < 0) return NULL;
+    if (get(args[1], &b, 'd', -1, 0, "b") < 0) {
+        release(&a);
+        return NULL;
+    }
+    int same = N(&a) == N(&b);
+    for (Py_ssize_t i = 0; same && i < N(&a); i++) same = D(&a)[i] == D(&b)[i];
+    release(&b), release(&a);
+    return PyBool_FromLong(same);
+}
+
+/* deviation(x (n,), reference (n,), frame (n, n) or None, out (n,)): out = frame (x − ref) */
+static PyObject *k_deviation(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) return PyErr_Format(PyExc_TypeError, "deviation: 4 arguments");
+    Buf x, ref, T, out;
+    T.held = 0;
+    if (get(args[0], &x, 'd', -1, 0, "x") < 0) return NULL;
+    Py_ssize_t n = N(&x);
+    if (n > 64) {
+        release(&x);
+        return PyErr_Format(PyExc_ValueError, "deviation: at most 64 states");
+    }
+    if (get(args[1], &ref, 'd', n, 0, "reference") < 0) goto c1;
+    if (get(args[3], &out, 'd', n, 1, "out") < 0) goto c2;
+    if (args[2] != Py_None && get(args[2], &T, 'd', n * n, 0, "frame") < 0) goto c3;
+    double d[64];
+    for (Py_ssize_t i = 0; i < n; i++) d[i] = D(&x)[i] - D(&ref)[i];
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!T.held) {
+            D(&out)[i] = d[i];
+            continue;
+        }
+        double acc = 0.0;
+        for (Py_ssize_t j = 0; j < n; j++) acc += D(&T)[i * n + j] * d[j];
+        D(&out)[i] = acc;
+    }
+    release(&T), release(&out), release(&ref), release(&x);
+    Py_RETURN_NONE;
+c3:
+    release(&out);
+c2:
+    release(&ref);
+c1:
+    release(&x);
+    return NULL;
+}
+
+/* distinct(new (k,), times (N,), tol) -> m: new[:m] holds, in order, the values of new at
+ * more than tol from every one of times */
+static PyObject *k_distinct(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) return PyErr_Format(PyExc_TypeError, "distinct: 3 arguments");
+    double tol = PyFloat_AsDouble(args[2]);
+    if (tol == -1.0 && PyErr_Occurred()) return NULL;
+    Buf nw, tv;
+    if (get(args[0], &nw, 'd', -1, 1, "new") < 0) return NULL;
+    if (get(args[1], &tv, 'd', -1, 0, "times") < 0) {
+        release(&nw);
+        return NULL;
+    }
+    Py_ssize_t kept = 0;
+    for (Py_ssize_t i = 0; i < N(&nw); i++) {
+        double v = D(&nw)[i], gap = INFINITY;
+        for (Py_ssize_t j = 0; j < N(&tv); j++) gap = fmin(gap, fabs(v - D(&tv)[j]));
+        if (gap > tol) D(&nw)[kept++] = v;
+    }
+    release(&tv), release(&nw);
+    return PyLong_FromSsize_t(kept);
+}
+
+/* ---------------------------------------------------------------- active sets ---------- */
+
+/* active_set(times (N,), signs int8 (N nc,), out_times (N,), out_signs int8 (N, nc),
+ *            sorted_times out (N,)) -> k: the instants with an active row, increasing, with
+ * their signs, in out_*[:k]; every instant, increasing, in sorted_times. (Instants are
+ * distinct: the order of equal ones does not arise.) */
+static PyObject *k_active_set(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) return PyErr_Format(PyExc_TypeError, "active_set: 5 arguments");
+    Buf t, sg, ot, os, st;
+    if (get(args[0], &t, 'd', -1, 0, "times") < 0) return NULL;
+    Py_ssize_t n = N(&t);
+    if (get(args[1], &sg, 'b', -1, 0, "signs") < 0) goto a1;
+    Py_ssize_t nc = n ? N(&sg) / n : 0;
+    if (nc * n != N(&sg)) {
+        PyErr_SetString(PyExc_ValueError, "active_set: signs not (N, n_c)");
+        goto a2;
+    }
+    if (get(args[2], &ot, 'd', n, 1, "out_times") < 0) goto a2;
+    if (get(args[3], &os, 'b', n * nc, 1, "out_signs") < 0) goto a3;
+    if (get(args[4], &st, 'd', n, 1, "sorted_times") < 0) goto a4;
+    {
+        const double *tv = D(&t);
+        const signed char *sv = (const signed char *)sg.view.buf;
+        double *o = D(&ot), *srt = D(&st);
+        signed char *osv = (signed char *)os.view.buf;
+        Py_ssize_t k = 0;
+        for (Py_ssize_t i = 0; i < n; i++) { /* insertion sort of every instant */
+            double v = tv[i];
+            Py_ssize_t j = i;
+            for (; j > 0 && srt[j - 1] > v; j--) srt[j] = srt[j - 1];
+            srt[j] = v;
+        }
+        for (Py_ssize_t i = 0; i < n; i++) {
+            int any = 0;
+            for (Py_ssize_t r = 0; r < nc; r++) any |= sv[i * nc + r] != 0;
+            if (!any) continue;
+            Py_ssize_t j = k; /* insertion by time, rows along */
+            for (; j > 0 && o[j - 1] > tv[i]; j--) {
+                o[j] = o[j - 1];
+                memcpy(osv + j * nc, osv + (j - 1) * nc, (size_t)nc);
+            }
+            o[j] = tv[i];
+            memcpy(osv + j * nc, sv + i * nc, (size_t)nc);
+            k++;
+        }
+        release(&st), release(&os), release(&ot), release(&sg), release(&t);
+        return PyLong_FromSsize_t(k);
+    }
+a4:
+    release(&os);
+a3:
+    release(&ot);
+a2:
+    release(&sg);
+a1:
+    release(&t);
+    return NULL;
+}
+
+/* seed(active_times (k,), active_signs int8 (k, nc), period, initial (I,),
+ *      out_times (I + k,), out_signs int8 ((I + k), nc)) -> count
+ * The next tick's instants: the initial ones (no active sign), then the active instants
+ * shifted by −period that stay > 0 and ≥ 1e-9 from every initial one, with their signs. */
+static PyObject *k_seed(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) return PyErr_Format(PyExc_TypeError, "seed: 6 arguments");
+    double period = PyFloat_AsDouble(args[2]);
+    if (period == -1.0 && PyErr_Occurred()) return NULL;
+    Buf at, as, in, ot, os;
+    if (get(args[0], &at, 'd', -1, 0, "active_times") < 0) return NULL;
+    Py_ssize_t k = N(&at);
+    if (get(args[1], &as, 'b', -1, 0, "active_signs") < 0) goto s1;
+    Py_ssize_t nc = k ? N(&as) / k : 0;
+    if (get(args[3], &in, 'd', -1, 0, "initial") < 0) goto s2;
+    Py_ssize_t ni = N(&in);
+    if (get(args[4], &ot, 'd', ni + k, 1, "out_times") < 0) goto s3;
+    if (get(args[5], &os, 'b', -1, 1, "out_signs") < 0) goto s4;
+    {
+        Py_ssize_t width = (ni + k) ? N(&os) / (ni + k) : 0;
+        if (k && width != nc) {
+            PyErr_SetString(PyExc_ValueError, "seed: out_signs not (I + k, n_c)");
+            release(&os);
+            goto s4;
+        }
+        double *o = D(&ot);
+        signed char *osv = (signed char *)os.view.buf;
+        const signed char *asv = (const signed char *)as.view.buf;
+        memcpy(o, D(&in), sizeof(double) * (size_t)ni);
+        memset(osv, 0, (size_t)N(&os));
+        Py_ssize_t count = ni;
+        for (Py_ssize_t i = 0; i < k; i++) {
+            double v = D(&at)[i] - period;
+            if (!(v > 0.0)) continue;
+            double gap = INFINITY;
+            for (Py_ssize_t j = 0; j < ni; j++) gap = fmin(gap, fabs(v - D(&in)[j]));
+            if (!(gap > 1e-9)) continue; /* a duplicate QP row */
+            o[count] = v;
+            memcpy(osv + count * width, asv + i * nc, (size_t)nc);
+            count++;
+        }
+        release(&os), release(&ot), release(&in), release(&as), release(&at);
+        return PyLong_FromSsize_t(count);
+    }
+s4:
+    release(&ot);
+s3:
+    release(&in);
+s2:
+    release(&as);
+s1:
+    release(&at);
+    return NULL;
+}
+
+/* qp_signs(duals (k,), out int8 (k,)) -> active rows: the sign of each multiplier */
+static PyObject *k_qp_signs(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) return PyErr_Format(PyExc_TypeError, "qp_signs: 2 arguments");
+    Buf d, o;
+    if (get(args[0], &d, 'd', -1, 0, "duals") < 0) return NULL;
+    if (get(args[1], &o, 'b', N(&d), 1, "out") < 0) {
+        release(&d);
+        return NULL;
+    }
+    Py_ssize_t active = 0;
+    signed char *ov = (signed char *)o.view.buf;
+    for (Py_ssize_t i = 0; i < N(&d); i++) {
+        double v = D(&d)[i];
+        ov[i] = (signed char)(v > 0.0 ? 1 : (v < 0.0 ? -1 : 0));
+        active += ov[i] != 0;
+    }
+    release(&o), release(&d);
+    return PyLong_FromSsize_t(active);
+}
+
+/* daqp_sense(warm int8 (k,), out int32 (k,)): −1 → 3 (lower active), 0 → 0, +1 → 1 */
+static PyObject *k_daqp_sense(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) return PyErr_Format(PyExc_TypeError, "daqp_sense: 2 arguments");
+    Buf w, o;
+    if (get(args[0], &w, 'b', -1, 0, "warm") < 0) return NULL;
+    if (get(args[1], &o, 'i', N(&w), 1, "out") < 0) {
+        release(&w);
+        return NULL;
+    }
+    const signed char *wv = (const signed char *)w.view.buf;
+    for (Py_ssize_t i = 0; i < N(&w); i++) {
+        int v = wv[i] > 0 ? 1 : (wv[i] < 0 ? 3 : 0);
+        if (o.view.itemsize == 4) ((int *)o.view.buf)[i] = v;
+        else ((long long *)o.view.buf)[i] = v;
+    }
+    release(&o), release(&w);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef module_methods[] = {
+    {"finite", (PyCFunction)(void (*)(void))k_finite, METH_FASTCALL, "all finite"},
+    {"equal", (PyCFunction)(void (*)(void))k_equal, METH_FASTCALL, "element-wise equal"},
+    {"active_set", (PyCFunction)(void (*)(void))k_active_set, METH_FASTCALL,
+     "active instants, increasing"},
+    {"seed", (PyCFunction)(void (*)(void))k_seed, METH_FASTCALL, "the next tick's instants"},
+    {"qp_signs", (PyCFunction)(void (*)(void))k_qp_signs, METH_FASTCALL, "multipliers' signs"},
+    {"daqp_sense", (PyCFunction)(void (*)(void))k_daqp_sense, METH_FASTCALL,
+     "warm signs as DAQP's sense flags"},
+    {"distinct", (PyCFunction)(void (*)(void))k_distinct, METH_FASTCALL,
+     "the new instants not yet sampled"},
+    {"deviation", (PyCFunction)(void (*)(void))k_deviation, METH_FASTCALL, "frame (x − ref)"},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "mpc._kernels",
+                                    "Compiled kernels of the certificate and Algorithm 1", -1,
+                                    module_methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__kernels(void) {
+    if (PyType_Ready(&KernelType) < 0 || PyType_Ready(&SolverType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    Py_INCREF(&KernelType);
+    if (PyModule_AddObject(m, "Kernel", (PyObject *)&KernelType) < 0) {
+        Py_DECREF(&KernelType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&SolverType);
+    if (PyModule_AddObject(m, "Solver", (PyObject *)&SolverType) < 0) {
+        Py_DECREF(&SolverType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -1,0 +1,19 @@
+"""The optional compiled kernels (mpc._kernels); everything else is in pyproject.toml.
+
+``optional=True``: where no C compiler is present the build goes on without the extension and
+``mpc`` uses its pure-Python kernels (docs/performance.md, "Compiled kernels").
+"""
+
+from setuptools import Extension, setup
+
+setup(
+    ext_modules=[
+        Extension(
+            "mpc._kernels",
+            ["mpc/_kernels.c"],
+            # No fused multiply-adds behind our back: the same results on every architecture.
+            extra_compile_args=["-O3", "-ffp-contract=off", "-std=c99"],
+            optional=True,
+        )
+    ]
+)

@@ -1,0 +1,260 @@
+"""The compiled kernels (mpc._kernels) against the pure-Python ones: same verdicts, same values.
+
+Each check runs both ways on the same data — the certificate's pieces on random and
+adversarial curves (hypothesis), the QP rows, whole solves of the Flying Platform and the x500,
+and closed-loop controllers — and must agree in values (1e-12 where the problem is well
+conditioned) and exactly in verdicts, except where a curve touches its bound to rounding
+(hypothesis sets bounds at a curve's own extremum): then either verdict is right, and the two
+computations of that one value may fall either side of it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from configs.vehicle import load_model
+from mpc import Controller, ControllerConfig, LaguerreBasis, Problem
+from mpc import _native as kernels
+from mpc.certificate import CertificateKernel, _candidates, exact_extrema
+from mpc.models.flying_platform import FlyingPlatform
+
+ROOT = Path(__file__).resolve().parents[2]
+
+compiled = pytest.mark.skipif(
+    kernels.compiled is None, reason=f"mpc._kernels not built: {kernels.description}"
+)
+
+
+def test_the_extension_is_built_where_a_compiler_is() -> None:
+    """CI has gcc: a build that silently fell back to numpy would skip every test below."""
+    if shutil.which("gcc") or shutil.which("cc"):
+        assert kernels.compiled is not None, kernels.description
+
+
+def test_the_environment_selects_the_kernels() -> None:
+    code = "import mpc._native as k; print(k.description)"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**env, "IHMPC_KERNELS": "python"},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert out.startswith("pure Python (IHMPC_KERNELS=python)")
+    bad = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**env, "IHMPC_KERNELS": "fast"},
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert bad.returncode != 0 and "IHMPC_KERNELS='fast': expected auto, native or python" in (
+        bad.stderr
+    )
+
+
+BASES = (LaguerreBasis(5, 5.0), LaguerreBasis(3, 2.0), LaguerreBasis(7, 8.0))
+PAIRS = {
+    b.size: (CertificateKernel(b, native=True), CertificateKernel(b, native=False))
+    for b in BASES
+    if kernels.compiled is not None
+}
+GRIDS = {b.size: (b, b(np.linspace(0.0, 20.0 / b.decay, 4001))) for b in BASES}
+fraction = st.sampled_from([0.0, 0.2, 0.5, 0.9, 0.99, 1.0, 1.01, 1.5, np.inf])
+
+
+def _bounds(f: np.ndarray, lo_frac: float, hi_frac: float, wiggle: float) -> tuple[float, float]:
+    lower = -lo_frac * wiggle * max(0.0, -f.min()) if np.isfinite(lo_frac) else -np.inf
+    upper = hi_frac * wiggle * max(0.0, f.max()) if np.isfinite(hi_frac) else np.inf
+    return lower, upper
+
+
+def _tie(basis: LaguerreBasis, row: np.ndarray, lower: float, upper: float) -> bool:
+    """The curve's exact extremum is its bound to rounding: a verdict either way is right."""
+    _, f_max, _, f_min = exact_extrema(basis, row[None, :])
+    scale = max(1.0, float(np.abs(row).max()))
+    return bool(abs(f_max[0] - upper) <= 1e-11 * scale or abs(f_min[0] - lower) <= 1e-11 * scale)
+
+
+@compiled
+@settings(max_examples=1500, deadline=None)
+@given(
+    st.sampled_from([b.size for b in BASES]),
+    st.lists(st.floats(-10.0, 10.0, allow_nan=False), min_size=7, max_size=7),
+    fraction,
+    fraction,
+    st.floats(0.9, 1.1),
+)
+def test_certificate_pieces_agree(
+    size: int, c: list[float], lo_frac: float, hi_frac: float, wiggle: float
+) -> None:
+    basis, tau = GRIDS[size]
+    native, python = PAIRS[size]
+    row = np.array(c[:size])
+    lower, upper = _bounds(row @ tau, lo_frac, hi_frac, wiggle)
+    lo, hi, rows = np.array([lower]), np.array([upper]), row[None, :]
+    tie = _tie(basis, row, lower, upper)
+    if not tie:
+        assert native.hull_check(rows, lo, hi)[0] == python.hull_check_py(rows, lo, hi)[0]
+    # Stationary points: the same instants (any order) and values, as closely as their
+    # conditioning allows — hypothesis's curves include near-double roots (a leading
+    # coefficient of 1e-12), known to ~√eps by either method; test_candidates_agree_to_1e_12
+    # holds well-separated ones to 1e-12.
+    t_c, f_c = native.candidates(rows)
+    t_p, f_p = _candidates(basis, rows)
+    scale = max(1.0, float(np.abs(f_p).max()))
+    np.testing.assert_allclose(np.sort(f_c), np.sort(f_p), rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(np.sort(t_c), np.sort(t_p), rtol=1e-6, atol=1e-9)
+    if tie:
+        return
+    mono_c = native.monotone_check(rows, t_p, f_p, lo, hi)[0]
+    assert mono_c == python.monotone_check_py(rows, t_p, f_p, lo, hi)[0]
+    for breakpoints in (None, t_p):
+        a = native.refine(rows, lo, hi, np.array([0]), breakpoints)
+        b = python.refine_py(rows, lo, hi, np.array([0]), breakpoints)
+        assert (a.satisfied, a.undecided_rows, a.refinements) == (
+            b.satisfied,
+            b.undecided_rows,
+            b.refinements,
+        )
+        assert len(a.violations) == len(b.violations)
+        for (ra, ta), (rb, tb) in zip(a.violations, b.violations, strict=True):
+            assert ra == rb and ta == pytest.approx(tb, rel=1e-12, abs=1e-12)
+
+
+@compiled
+def test_candidates_agree_to_1e_12() -> None:
+    """20 000 random rows: the stationary points by Aberth's iteration (C) and by companion
+    eigenvalues (LAPACK), and the values there."""
+    basis = GRIDS[5][0]
+    native = PAIRS[5][0]
+    c = np.random.default_rng(1).normal(size=(20_000, 5))
+    t_c, f_c = native.candidates(c)
+    t_p, f_p = _candidates(basis, c)
+    assert native.compiled.candidates(c, np.empty_like(c), np.empty_like(c))  # no fallback
+    np.testing.assert_allclose(np.sort(t_c, axis=1), np.sort(t_p, axis=1), rtol=0, atol=1e-12)
+    scale = np.maximum(1.0, np.abs(f_p).max(axis=1, keepdims=True))
+    np.testing.assert_allclose(
+        np.sort(f_c, axis=1) / scale, np.sort(f_p, axis=1) / scale, rtol=0, atol=1e-12
+    )
+
+
+@compiled
+def test_many_rows_at_once_agree() -> None:
+    """500 random rows in one call of each piece, bounds around the curves' own range."""
+    basis, tau = GRIDS[5]
+    native, python = PAIRS[5]
+    rng = np.random.default_rng(11)
+    c = rng.normal(size=(500, 5))
+    f = c @ tau
+    lower = -rng.uniform(0.0, 1.3, 500) * np.maximum(-f.min(axis=1), 0.0)
+    upper = rng.uniform(0.0, 1.3, 500) * np.maximum(f.max(axis=1), 0.0)
+    np.testing.assert_array_equal(
+        native.hull_check(c, lower, upper), python.hull_check_py(c, lower, upper)
+    )
+    t, v = _candidates(basis, c)
+    np.testing.assert_array_equal(
+        native.monotone_check(c, t, v, lower, upper),
+        python.monotone_check_py(c, t, v, lower, upper),
+    )
+    rows = np.flatnonzero(~python.hull_check_py(c, lower, upper))
+    assert rows.size > 100
+    for breakpoints in (None, t):
+        a = native.refine(c, lower, upper, rows, breakpoints)
+        b = python.refine_py(c, lower, upper, rows, breakpoints)
+        assert a.satisfied == b.satisfied and a.undecided_rows == b.undecided_rows
+        assert a.refinements == b.refinements
+        assert [r for r, _ in a.violations] == [r for r, _ in b.violations]
+        np.testing.assert_allclose(
+            [t for _, t in a.violations], [t for _, t in b.violations], rtol=1e-12
+        )
+
+
+def _pair(model: object) -> tuple[Problem, Problem]:
+    A, B = model.linearize()  # type: ignore[attr-defined]
+    Q, R = model.cost_matrices()  # type: ignore[attr-defined]
+    C, lo, hi = model.input_constraints()  # type: ignore[attr-defined]
+    basis = LaguerreBasis(5, 5.0)
+    return tuple(  # type: ignore[return-value]
+        Problem(A, B, Q, R, C, lo, hi, basis, native=flag) for flag in (True, False)
+    )
+
+
+@compiled
+@pytest.mark.parametrize("vehicle", ["flying_platform", "x500"])
+def test_solves_agree(vehicle: str) -> None:
+    model = (
+        FlyingPlatform()
+        if vehicle == "flying_platform"
+        else load_model(ROOT / "configs" / "x500.toml")
+    )
+    native, python = _pair(model)
+    rng = np.random.default_rng(3)
+    paths: set[tuple[str, int]] = set()
+    for scale in (0.01, 0.3, 1.0, 2.0, 4.0):
+        for _ in range(8):
+            x = rng.normal(size=native.n_states) * scale
+            for direction in (None, rng.normal(size=native.n_states) * scale):
+                a = native.solve(x, direction=direction, max_iterations=4)
+                b = python.solve(x, direction=direction, max_iterations=4)
+                paths.add((a.status.value, a.iterations))
+                same = (a.status, a.iterations, a.converged)
+                assert same == (b.status, b.iterations, b.converged)
+                np.testing.assert_allclose(a.coefficients, b.coefficients, rtol=1e-9, atol=1e-9)
+                np.testing.assert_allclose(a.sample_times, b.sample_times, rtol=0, atol=1e-9)
+                np.testing.assert_array_equal(a.active_signs, b.active_signs)
+                assert a.fraction == pytest.approx(b.fraction, abs=1e-9)
+                assert a.cost == pytest.approx(b.cost, rel=1e-9, nan_ok=True)
+    # Both the unconstrained path and constrained ones of several iterations were compared.
+    assert {it for _, it in paths} >= {1, 2}
+    assert len(paths) >= 3
+
+
+@compiled
+def test_rows_agree_with_and_without_the_governor() -> None:
+    native, python = _pair(FlyingPlatform())
+    rng = np.random.default_rng(5)
+    times = np.concatenate([native._initial_times, rng.uniform(0.0, 3.0, 7)])
+    base = rng.normal(size=(native.n_constraints, native.basis.size))
+    x = rng.normal(size=native.n_states)
+    gov = native._governor(x, rng.normal(size=native.n_states))
+    assert gov is not None
+    for g, reserve in ((None, False), (None, True), (gov, False)):
+        a = native._sampled_rows(times, base, g, reserve)
+        b = python._sampled_rows(times, base, g, reserve)
+        for u, v in zip(a[:3], b[:3], strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12)
+        assert a[3] == b[3]
+
+
+@compiled
+def test_closed_loop_inputs_agree() -> None:
+    """300 ticks of a 1 m set-point shift and back, each controller on its own kernels."""
+    model = FlyingPlatform()
+    cfg = ControllerConfig()
+    a, b = (
+        Controller(problem, trim_input=model.trim_input(), period_s=cfg.period_s)
+        for problem in _pair(model)
+    )
+    A, B = model.linearize()
+    x = np.zeros(12)
+    target = np.zeros(12)
+    worst = 0.0
+    for tick in range(300):
+        target[0] = 1.0 if 20 <= tick < 150 else 0.0
+        ua, sa = a.step(x, target)
+        ub, sb = b.step(x, target)
+        assert (sa.status, sa.iterations) == (sb.status, sb.iterations), tick
+        worst = max(worst, float(np.abs(ua - ub).max()))
+        x = x + 0.01 * (A @ x + B @ (ua - a.trim_input))
+    assert worst <= 1e-9
