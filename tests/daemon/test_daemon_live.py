@@ -268,7 +268,8 @@ def test_hundreds_of_stops_under_traffic_end_cleanly(
         n, m = _cycle(controller, tmp_path, k, rng)
         ticks, sent, flown = ticks + n, sent + m, flown + (m > 0)
     # Stops came at every stage: before the first tick, before ACTIVE, while flying. (How many
-    # cycles fly before their stop moves with the machine's load: 15 to 60 of 200 seen.)
+    # cycles fly before their stop moves with the machine's load: 55 of 200 here idle, 15 on a
+    # CI run beside two callgrind jobs.)
     assert 0 < flown < CYCLES and sent > 0 and ticks > sent
     print(f"{CYCLES} cycles: {ticks} ticks, {sent} set-points, {flown} cycles flew")
     assert not [r for r in caplog.records if "did not end" in r.getMessage()]
