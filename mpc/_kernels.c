@@ -95,10 +95,16 @@ typedef struct {
     double *product;     /* (s (n_e + 1), nh) */
     double *exp_nodes;   /* (n_e + 1,) */
     double *to_bern;     /* (s, s): power basis on [0, 1] to Bernstein */
+    /* The last stationary points found for each constraint row (check's rows), the next
+     * check's starting guesses: between iterations and ticks a row changes little. */
+    double *warm_re, *warm_im;
+    unsigned char *warm_ok;
+    Py_ssize_t warm_rows;
 } Kernel;
 
 static void Kernel_dealloc(Kernel *self) {
     free(self->mem);
+    free(self->warm_re), free(self->warm_im), free(self->warm_ok);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
@@ -231,12 +237,14 @@ e1:
  * Real arithmetic throughout: C99's complex division and cabs (Smith's algorithm, hypot) cost
  * several times more and their overflow care is not needed at these magnitudes.
  * Returns 0, or -1 when it did not converge (the caller then takes numpy's eigenvalues). */
-static int monic_roots(const double *a, int d, double *zr, double *zi) {
+static int monic_roots(const double *a, int d, double *zr, double *zi, int warm) {
     if (d == 1) {
         zr[0] = -a[0], zi[0] = 0.0;
         return 0;
     }
-    /* Start on a circle of the Cauchy radius's scale, rotated off the real axis. */
+    /* Start from the given guesses (warm), moved off the real axis (real starts stay real: a
+     * complex pair could not be found) and apart; else on a circle of the Cauchy radius's
+     * scale, rotated off the real axis. */
     double radius = 0.0;
     for (int k = 0; k < d; k++) {
         double r = pow(fabs(a[k]), 1.0 / (double)(d - k));
@@ -246,9 +254,16 @@ static int monic_roots(const double *a, int d, double *zr, double *zi) {
         for (int k = 0; k < d; k++) zr[k] = zi[k] = 0.0;
         return 0;
     }
-    for (int k = 0; k < d; k++) {
-        double angle = 2.0 * M_PI * k / d + 0.4;
-        zr[k] = radius * cos(angle), zi[k] = radius * sin(angle);
+    if (warm) {
+        for (int k = 0; k < d; k++) {
+            double nudge = 1e-3 * (fabs(zr[k]) + fabs(zi[k]) + 1e-3 * radius);
+            zi[k] += (k % 2 ? -nudge : nudge) * (1.0 + 0.1 * k);
+        }
+    } else {
+        for (int k = 0; k < d; k++) {
+            double angle = 2.0 * M_PI * k / d + 0.4;
+            zr[k] = radius * cos(angle), zi[k] = radius * sin(angle);
+        }
     }
     /* A root is done when p(z) is at the rounding level of its own evaluation (backward
      * error ≤ 8 eps Σ|a_k||z|^k) or its step is below eps |z|. */
@@ -312,7 +327,8 @@ static int monic_roots(const double *a, int d, double *zr, double *zi) {
 /* Candidates of one row (t[0] = 0, then the real parts of the roots of P' − λP, clipped at 0;
  * none past 700/λ) and the row's values there; mono gets P's power coefficients.
  * Returns -1 for a row whose leading coefficient is negligible (numpy decides it). */
-static int candidates_row(const Kernel *K, const double *c, double *mono, double *t, double *f) {
+static int candidates_row(Kernel *K, const double *c, double *mono, double *t, double *f,
+                          Py_ssize_t row) {
     int s = K->s;
     double lam = K->lam;
     vecmat(c, K->poly, s, s, mono);
@@ -327,7 +343,18 @@ static int candidates_row(const Kernel *K, const double *c, double *mono, double
         if (!(fabs(lead) > 1e-12 * scale)) return -1;
         double a[MAX_S], zr[MAX_S], zi[MAX_S];
         for (int k = 0; k < s - 1; k++) a[k] = q[k] / lead;
-        if (monic_roots(a, s - 1, zr, zi) < 0) return -1;
+        int warm = row >= 0 && row < K->warm_rows && K->warm_ok[row];
+        if (warm) {
+            memcpy(zr, K->warm_re + row * MAX_S, sizeof(double) * (size_t)(s - 1));
+            memcpy(zi, K->warm_im + row * MAX_S, sizeof(double) * (size_t)(s - 1));
+        }
+        if (monic_roots(a, s - 1, zr, zi, warm) < 0 && (!warm || monic_roots(a, s - 1, zr, zi, 0) < 0))
+            return -1;
+        if (row >= 0 && row < K->warm_rows) {
+            memcpy(K->warm_re + row * MAX_S, zr, sizeof(double) * (size_t)(s - 1));
+            memcpy(K->warm_im + row * MAX_S, zi, sizeof(double) * (size_t)(s - 1));
+            K->warm_ok[row] = 1;
+        }
         double limit = 700.0 / lam;
         for (int k = 1; k < s; k++) {
             double r = zr[k - 1];
@@ -351,7 +378,7 @@ static PyObject *Kernel_candidates(Kernel *self, PyObject *const *args, Py_ssize
     int s = self->s, ok = 1;
     double mono[MAX_S];
     for (Py_ssize_t r = 0; r < n / s && ok; r++)
-        ok = candidates_row(self, D(&c) + r * s, mono, D(&t) + r * s, D(&f) + r * s) == 0;
+        ok = candidates_row(self, D(&c) + r * s, mono, D(&t) + r * s, D(&f) + r * s, -1) == 0;
     release(&f), release(&t), release(&c);
     return PyBool_FromLong(ok);
 e2:
@@ -479,6 +506,13 @@ static PyObject *Kernel_check(Kernel *self, PyObject *const *args, Py_ssize_t na
         goto done;
     }
     memset(bp, 0, sizeof(double) * (size_t)(R * s));
+    if (R > self->warm_rows) { /* the rows' warm starts, kept for the kernel's life */
+        free(self->warm_re), free(self->warm_im), free(self->warm_ok);
+        self->warm_re = malloc(sizeof(double) * (size_t)(R * MAX_S));
+        self->warm_im = malloc(sizeof(double) * (size_t)(R * MAX_S));
+        self->warm_ok = calloc((size_t)R, 1);
+        self->warm_rows = self->warm_re && self->warm_im && self->warm_ok ? R : 0;
+    }
     Py_ssize_t n_open = 0, n_new = 0, n_bad = 0, n_mono_open = 0;
     double mono[MAX_S];
     for (Py_ssize_t r = 0; r < R; r++)
@@ -487,7 +521,7 @@ static PyObject *Kernel_check(Kernel *self, PyObject *const *args, Py_ssize_t na
     if (n_open) {
         for (Py_ssize_t r = 0; r < R; r++) {
             if (!state[r]) continue;
-            if (candidates_row(self, c + r * s, mono, t + r * s, f + r * s) < 0) {
+            if (candidates_row(self, c + r * s, mono, t + r * s, f + r * s, r) < 0) {
                 code = -1;
                 break;
             }
@@ -886,9 +920,17 @@ static int Solver_init(Solver *self, PyObject *args, PyObject *kw) {
     return 0;
 }
 
+/* x86-64 with GCC: a second, AVX2 build of the row combinations, chosen at load time by the
+ * CPU (an ifunc). The same operations in the same order, two times wider: the same results. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define WIDE __attribute__((target_clones("avx2", "default")))
+#else
+#define WIDE
+#endif
+
 /* y (r,) = Σ_j x_j Mt[j, :] (+ y's own values when accumulate) */
-static inline void combine(const double *Mt, const double *x, Py_ssize_t k, Py_ssize_t r,
-                           double *y, int accumulate) {
+WIDE static void combine(const double *Mt, const double *x, Py_ssize_t k, Py_ssize_t r,
+                         double *y, int accumulate) {
     if (!accumulate)
         for (Py_ssize_t i = 0; i < r; i++) y[i] = 0.0;
     for (Py_ssize_t j = 0; j < k; j++) {

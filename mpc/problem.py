@@ -568,13 +568,43 @@ class Problem:
             else:
                 # The earlier instants' rows are unchanged (same base, same bounds): only the
                 # new instants' are built; the governor's box row stays last.
-                G_new, lo_new, hi_new, _ = self._sampled_rows(appended, base, gov, reserve)
-                cut = G_new.shape[0] - appended.size * n_c  # 1 with the box row, else 0
-                keep = rows[0].shape[0] - cut
-                G = np.concatenate([rows[0][:keep], G_new])
-                qlo = np.concatenate([rows[1][:keep], lo_new])
-                qhi = np.concatenate([rows[2][:keep], hi_new])
                 origin_feasible = False  # only read on the first iteration
+                cut = 0 if gov is None else 1
+                keep = rows[0].shape[0] - cut
+                if solver is not None:
+                    total = keep + appended.size * n_c + cut
+                    G = np.empty((total, rows[0].shape[1]))
+                    qlo, qhi = np.empty(total), np.empty(total)
+                    G[:keep], qlo[:keep], qhi[:keep] = (
+                        rows[0][:keep],
+                        rows[1][:keep],
+                        rows[2][:keep],
+                    )
+                    if gov is None:
+                        lo_q, hi_q = (
+                            (self._gov_lower, self._gov_upper)
+                            if reserve
+                            else (self._qp_lower, self._qp_upper)
+                        )
+                        solver.rows(appended, base, lo_q, hi_q, G[keep:], qlo[keep:], qhi[keep:])
+                    else:
+                        solver.rows_governed(
+                            appended,
+                            base,
+                            gov.per_unit,
+                            self._gov_lower,
+                            self._gov_upper,
+                            gov.box_lower,
+                            gov.box_upper,
+                            G[keep:],
+                            qlo[keep:],
+                            qhi[keep:],
+                        )
+                else:
+                    G_new, lo_new, hi_new, _ = self._sampled_rows(appended, base, gov, reserve)
+                    G = np.concatenate([rows[0][:keep], G_new])
+                    qlo = np.concatenate([rows[1][:keep], lo_new])
+                    qhi = np.concatenate([rows[2][:keep], hi_new])
             rows, appended = (G, qlo, qhi), None
             if iterations == 1 and origin_feasible:
                 # The unconstrained minimiser is feasible: it solves (9) exactly.
