@@ -17,6 +17,7 @@ import site
 import subprocess
 import sys
 import sysconfig
+import tarfile
 import zipfile
 from pathlib import Path
 
@@ -111,6 +112,38 @@ def test_the_wheel_builds_the_compiled_kernels(wheel: Path, venv: Path, tmp_path
     assert any(n.startswith("mpc/_kernels.") and n.endswith(".so") for n in names), names
     out = _run([str(venv / "bin" / "python"), "-c", _KERNELS], tmp_path, 60).stdout
     assert out.startswith("compiled (mpc._kernels)")
+
+
+def test_the_sdist_carries_the_kernels_and_builds_them(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """What a board without wheels installs from: the sdist holds mpc/_kernels.c and
+    setup.py, and ``pip wheel`` of it compiles the extension."""
+    if not (shutil.which("gcc") or shutil.which("cc")):
+        pytest.skip("no C compiler")
+    src = tmp_path_factory.mktemp("sdist-src")
+    for name in ("pyproject.toml", "README.md", "setup.py"):
+        shutil.copy2(ROOT / name, src / name)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.so")
+    for package in PACKAGES:
+        shutil.copytree(ROOT / package, src / package, ignore=ignore)
+    dist = tmp_path_factory.mktemp("sdist")
+    _run([sys.executable, "setup.py", "-q", "sdist", "-d", str(dist)], src, 120)
+    (tarball,) = dist.glob("ihmpc-*.tar.gz")
+    with tarfile.open(tarball) as tar:
+        names = tar.getnames()
+    assert any(n.endswith("/mpc/_kernels.c") for n in names)
+    assert any(n.endswith("/setup.py") for n in names)
+    out = tmp_path_factory.mktemp("sdist-wheel")
+    _run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+         "-w", str(out), str(tarball)],
+        cwd=out,
+        timeout_s=180,
+    )  # fmt: skip
+    (built,) = out.glob("ihmpc-*.whl")
+    wheel_names = zipfile.ZipFile(built).namelist()
+    assert any(n.startswith("mpc/_kernels.") and n.endswith(".so") for n in wheel_names)
 
 
 def test_without_a_compiler_the_wheel_falls_back_to_numpy(
