@@ -181,7 +181,7 @@ static void taylor_at(const Kernel *K, const double *mono, double a, double *out
     int s = K->s;
     double pw[MAX_S];
     pw[0] = 1.0;
-    for (int k = 1; k < s; k++) pw[k] = pow(a, (double)k); /* numpy's a ** lag */
+    for (int k = 1; k < s; k++) pw[k] = pw[k - 1] * a; /* numpy's a ** lag, to ~1 ulp a step */
     for (int k = 0; k < s; k++) {
         double acc = 0.0;
         for (int j = k; j < s; j++) acc += mono[j] * (K->binom[j * s + k] * pw[j - k]);
@@ -245,21 +245,25 @@ static int monic_roots(const double *a, int d, double *zr, double *zi, int warm)
     /* Start from the given guesses (warm), moved off the real axis (real starts stay real: a
      * complex pair could not be found) and apart; else on a circle of the Cauchy radius's
      * scale, rotated off the real axis. */
-    double radius = 0.0;
-    for (int k = 0; k < d; k++) {
-        double r = pow(fabs(a[k]), 1.0 / (double)(d - k));
-        if (r > radius) radius = r;
-    }
-    if (radius == 0.0) {
+    int zero = 1;
+    for (int k = 0; k < d; k++) zero &= a[k] == 0.0;
+    if (zero) {
         for (int k = 0; k < d; k++) zr[k] = zi[k] = 0.0;
         return 0;
     }
-    if (warm) {
+    double scale = 0.0;
+    for (int k = 0; warm && k < d; k++) scale = fmax(scale, fabs(zr[k]) + fabs(zi[k]));
+    if (warm && scale > 0.0 && isfinite(scale)) {
         for (int k = 0; k < d; k++) {
-            double nudge = 1e-3 * (fabs(zr[k]) + fabs(zi[k]) + 1e-3 * radius);
+            double nudge = 1e-6 * (fabs(zr[k]) + fabs(zi[k]) + 1e-3 * scale);
             zi[k] += (k % 2 ? -nudge : nudge) * (1.0 + 0.1 * k);
         }
     } else {
+        double radius = 0.0;
+        for (int k = 0; k < d; k++) {
+            double r = pow(fabs(a[k]), 1.0 / (double)(d - k));
+            if (r > radius) radius = r;
+        }
         for (int k = 0; k < d; k++) {
             double angle = 2.0 * M_PI * k / d + 0.4;
             zr[k] = radius * cos(angle), zi[k] = radius * sin(angle);
@@ -403,7 +407,7 @@ static int monotone_row(const Kernel *K, const double *c, const double *times,
         kt[j + 1] = vt, kf[j + 1] = vf;
     }
     double end = kt[s - 1] > K->horizon ? kt[s - 1] : K->horizon;
-    double mono[MAX_S] = {0}, taylor[MAX_S];
+    double mono[MAX_S] = {0}, taylor[MAX_S] = {0};
     vecmat(c, K->poly, s, s, mono);
     taylor_at(K, mono, end, taylor);
     double f_end = taylor[0] * exp(-lam * end);
@@ -702,7 +706,8 @@ static PyObject *Kernel_refine(Kernel *self, PyObject *const *args, Py_ssize_t n
         for (int p = 0; p < s + 1; p++) {
             double a = knots[p], b = knots[p + 1], h = b - a;
             taylor_at(self, mono, a, tay);
-            for (int k = 0; k < s; k++) tay[k] *= pow(h, (double)k);
+            double hk = 1.0;
+            for (int k = 0; k < s; k++) tay[k] *= hk, hk *= h;
             double beta[MAX_S];
             vecmat(tay, self->to_bern, s, s, beta); /* (shifted · h^k) in Bernstein form */
             if (push(&fin, s, row, a, b, beta) < 0) goto nomem;
@@ -928,12 +933,22 @@ static int Solver_init(Solver *self, PyObject *args, PyObject *kw) {
 #define WIDE
 #endif
 
-/* y (r,) = Σ_j x_j Mt[j, :] (+ y's own values when accumulate) */
+/* y (r,) = Σ_j x_j Mt[j, :] (+ y's own values when accumulate). The first term is assigned,
+ * not added to zeros: GCC turns a zeroing loop into memset, whose `rep stosb` callgrind counts
+ * byte by byte (19 k "instructions" for one tick's rows). */
 WIDE static void combine(const double *Mt, const double *x, Py_ssize_t k, Py_ssize_t r,
                          double *y, int accumulate) {
-    if (!accumulate)
-        for (Py_ssize_t i = 0; i < r; i++) y[i] = 0.0;
-    for (Py_ssize_t j = 0; j < k; j++) {
+    Py_ssize_t j = 0;
+    if (!accumulate) {
+        if (k == 0) {
+            for (Py_ssize_t i = 0; i < r; i++) y[i] = 0.0;
+            return;
+        }
+        const double x0 = x[0];
+        for (Py_ssize_t i = 0; i < r; i++) y[i] = x0 * Mt[i];
+        j = 1;
+    }
+    for (; j < k; j++) {
         const double xj = x[j], *row = Mt + j * r;
         for (Py_ssize_t i = 0; i < r; i++) y[i] += xj * row[i];
     }
@@ -1062,12 +1077,23 @@ f1:
 /* rows(times (N,), base (nc, s), lower, upper (nc,), G out (N nc, nf), qlo, qhi out (N nc,))
  * rows_governed(times, base, per_unit (nc, s), lower, upper, box_lo, box_hi,
  *               G out (N nc + 1, nf + 1), qlo, qhi out (N nc + 1,))
- * -> whether ξ = 0 satisfies every row. Problem._sampled_rows: τ at each instant from its
- * monomial form, G = τᵀ K N, the bounds less the unconstrained trajectory's value; with the
- * governor one more column (the rows per unit κ̂) and the box row. */
+ * [, start]) -> whether ξ = 0 satisfies every row. Problem._sampled_rows: τ at each instant
+ * from its monomial form, G = τᵀ K N, the bounds less the unconstrained trajectory's value;
+ * with the governor one more column (the rows per unit κ̂) and the box row. With start, the
+ * outputs are buffers of at least start + rows rows, written from row start (the earlier
+ * instants' rows stay: Algorithm 1's next iteration only adds instants). */
 static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs, int gov) {
     int want = gov ? 10 : 7;
-    if (nargs != want) return PyErr_Format(PyExc_TypeError, "rows: %d arguments", want);
+    if (nargs != want && nargs != want + 1)
+        return PyErr_Format(PyExc_TypeError, "rows: %d or %d arguments", want, want + 1);
+    Py_ssize_t start = 0; /* the first row written: G, qlo, qhi may be larger buffers */
+    if (nargs == want + 1) {
+        start = PyLong_AsSsize_t(args[want]);
+        if (start < 0) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "rows: start < 0");
+            return NULL;
+        }
+    }
     int s = self->s, g = gov ? 1 : 0;
     Py_ssize_t nc = self->nc, nf = self->nf;
     double box_lo = 0.0, box_hi = 0.0;
@@ -1084,18 +1110,23 @@ static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs
     if (get(args[1], &base, 'd', nc * s, 0, "base") < 0) goto r1;
     if (get(args[iL], &lo, 'd', nc, 0, "lower") < 0) goto r2;
     if (get(args[iL + 1], &hi, 'd', nc, 0, "upper") < 0) goto r3;
-    if (get(args[iG], &G, 'd', nrows * cols, 1, "G") < 0) goto r4;
-    if (get(args[iG + 1], &qlo, 'd', nrows, 1, "qlo") < 0) goto r5;
-    if (get(args[iG + 2], &qhi, 'd', nrows, 1, "qhi") < 0) goto r6;
+    Py_ssize_t exact = nargs == want ? 1 : 0; /* without start: the arrays are the rows */
+    if (get(args[iG], &G, 'd', exact ? nrows * cols : -1, 1, "G") < 0) goto r4;
+    if (get(args[iG + 1], &qlo, 'd', exact ? nrows : -1, 1, "qlo") < 0) goto r5;
+    if (get(args[iG + 2], &qhi, 'd', exact ? nrows : -1, 1, "qhi") < 0) goto r6;
+    if (N(&G) < (start + nrows) * cols || N(&qlo) < start + nrows || N(&qhi) < start + nrows) {
+        PyErr_SetString(PyExc_ValueError, "rows: buffers too small");
+        goto r7;
+    }
     if (gov && get(args[2], &per, 'd', nc * s, 0, "per_unit") < 0) goto r7;
     {
         const double *tv = D(&times), *P = self->tau_mono, *bv = D(&base);
-        double *gm = D(&G), *l = D(&qlo), *u = D(&qhi);
+        double *gm = D(&G) + start * cols, *l = D(&qlo) + start, *u = D(&qhi) + start;
         int feasible = 1;
         for (Py_ssize_t k = 0; k < Nt; k++) {
             double t = tv[k], tau[MAX_S], pw[MAX_S], e = exp(-self->lam * t);
             pw[0] = 1.0;
-            for (int j = 1; j < s; j++) pw[j] = pow(t, (double)j); /* numpy's times ** powers */
+            for (int j = 1; j < s; j++) pw[j] = pw[j - 1] * t; /* numpy's times ** powers */
             for (int i = 0; i < s; i++) {
                 double acc = 0.0;
                 for (int j = 0; j < s; j++) acc += P[i * s + j] * pw[j];

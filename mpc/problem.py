@@ -282,6 +282,11 @@ class Problem:
         self._no_signs = np.zeros(0, dtype=np.int8)
         self._solver = None
         """The compiled maps of (6) (``mpc._kernels.Solver``), or None."""
+        self._buffers = {
+            flag: (np.empty((16 * n_c + 1, self.n_free + flag)), np.empty(16 * n_c + 1),
+                   np.empty(16 * n_c + 1))
+            for flag in (False, True)
+        }  # fmt: skip
         if self._native is not None:
             self._solver = self._native.Solver(
                 self._KF,
@@ -358,6 +363,21 @@ class Problem:
             qlo = np.append((lo - offset).reshape(-1), gov.box_lower)
             qhi = np.append((hi - offset).reshape(-1), gov.box_upper)
         return G, qlo, qhi, bool(np.all(qlo <= 0.0) and np.all(qhi >= 0.0))
+
+    def _row_buffers(
+        self, rows: int, governed: bool, keep: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The compiled path's QP rows, kept between solves (views of their first rows go to
+        the backend, which copies them): at least ``rows`` rows, the first ``keep`` kept."""
+        buffers = self._buffers[governed]
+        if buffers[0].shape[0] < rows:
+            size = max(rows, 2 * buffers[0].shape[0])
+            cols = self.n_free + (1 if governed else 0)
+            grown = (np.empty((size, cols)), np.empty(size), np.empty(size))
+            for old, new in zip(buffers, grown, strict=True):
+                new[:keep] = old[:keep]
+            self._buffers[governed] = buffers = grown
+        return buffers
 
     def _governor(self, x: FloatArray, direction: ArrayLike | None) -> _Governor | None:
         """The governor's variable for reference step ``direction`` (None: no step to take)."""
@@ -561,50 +581,53 @@ class Problem:
         x_now = x_eff
         rows: tuple[FloatArray, FloatArray, FloatArray] | None = None
         appended: FloatArray | None = None  # instants added since ``rows`` was built
+        box = 0 if gov is None else 1
         while True:
             iterations += 1
-            if rows is None or appended is None:
+            if solver is not None:
+                # Rows in the problem's buffers: the first iteration's from row 0, a later
+                # one's new instants after the earlier rows (the box row, governing, last).
+                start = 0 if appended is None or rows is None else rows[0].shape[0] - box
+                n_rows = start + (times.size if start == 0 else appended.size) * n_c + box
+                G_buf, lo_buf, hi_buf = self._row_buffers(n_rows, gov is not None, start)
+                new_times = times if start == 0 else appended
+                if gov is None:
+                    lo_q, hi_q = (
+                        (self._gov_lower, self._gov_upper)
+                        if reserve
+                        else (self._qp_lower, self._qp_upper)
+                    )
+                    feasible = solver.rows(
+                        new_times, base, lo_q, hi_q, G_buf, lo_buf, hi_buf, start
+                    )
+                else:
+                    feasible = solver.rows_governed(
+                        new_times,
+                        base,
+                        gov.per_unit,
+                        self._gov_lower,
+                        self._gov_upper,
+                        gov.box_lower,
+                        gov.box_upper,
+                        G_buf,
+                        lo_buf,
+                        hi_buf,
+                        start,
+                    )
+                G, qlo, qhi = G_buf[:n_rows], lo_buf[:n_rows], hi_buf[:n_rows]
+                origin_feasible = start == 0 and feasible
+            elif rows is None or appended is None:
                 G, qlo, qhi, origin_feasible = self._sampled_rows(times, base, gov, reserve)
             else:
                 # The earlier instants' rows are unchanged (same base, same bounds): only the
                 # new instants' are built; the governor's box row stays last.
-                origin_feasible = False  # only read on the first iteration
                 cut = 0 if gov is None else 1
                 keep = rows[0].shape[0] - cut
-                if solver is not None:
-                    total = keep + appended.size * n_c + cut
-                    G = np.empty((total, rows[0].shape[1]))
-                    qlo, qhi = np.empty(total), np.empty(total)
-                    G[:keep], qlo[:keep], qhi[:keep] = (
-                        rows[0][:keep],
-                        rows[1][:keep],
-                        rows[2][:keep],
-                    )
-                    if gov is None:
-                        lo_q, hi_q = (
-                            (self._gov_lower, self._gov_upper)
-                            if reserve
-                            else (self._qp_lower, self._qp_upper)
-                        )
-                        solver.rows(appended, base, lo_q, hi_q, G[keep:], qlo[keep:], qhi[keep:])
-                    else:
-                        solver.rows_governed(
-                            appended,
-                            base,
-                            gov.per_unit,
-                            self._gov_lower,
-                            self._gov_upper,
-                            gov.box_lower,
-                            gov.box_upper,
-                            G[keep:],
-                            qlo[keep:],
-                            qhi[keep:],
-                        )
-                else:
-                    G_new, lo_new, hi_new, _ = self._sampled_rows(appended, base, gov, reserve)
-                    G = np.concatenate([rows[0][:keep], G_new])
-                    qlo = np.concatenate([rows[1][:keep], lo_new])
-                    qhi = np.concatenate([rows[2][:keep], hi_new])
+                G_new, lo_new, hi_new, _ = self._sampled_rows(appended, base, gov, reserve)
+                G = np.concatenate([rows[0][:keep], G_new])
+                qlo = np.concatenate([rows[1][:keep], lo_new])
+                qhi = np.concatenate([rows[2][:keep], hi_new])
+                origin_feasible = False  # only read on the first iteration
             rows, appended = (G, qlo, qhi), None
             if iterations == 1 and origin_feasible:
                 # The unconstrained minimiser is feasible: it solves (9) exactly.
