@@ -587,10 +587,12 @@ class Problem:
             if solver is not None:
                 # Rows in the problem's buffers: the first iteration's from row 0, a later
                 # one's new instants after the earlier rows (the box row, governing, last).
-                start = 0 if appended is None or rows is None else rows[0].shape[0] - box
-                n_rows = start + (times.size if start == 0 else appended.size) * n_c + box
+                if appended is None or rows is None:
+                    new_times, start = times, 0
+                else:
+                    new_times, start = appended, rows[0].shape[0] - box
+                n_rows = start + new_times.size * n_c + box
                 G_buf, lo_buf, hi_buf = self._row_buffers(n_rows, gov is not None, start)
-                new_times = times if start == 0 else appended
                 if gov is None:
                     lo_q, hi_q = (
                         (self._gov_lower, self._gov_upper)
@@ -615,7 +617,7 @@ class Problem:
                         start,
                     )
                 G, qlo, qhi = G_buf[:n_rows], lo_buf[:n_rows], hi_buf[:n_rows]
-                origin_feasible = start == 0 and feasible
+                origin_feasible = start == 0 and bool(feasible)
             elif rows is None or appended is None:
                 G, qlo, qhi, origin_feasible = self._sampled_rows(times, base, gov, reserve)
             else:
