@@ -1,10 +1,10 @@
 """Instructions per call of each kernel, compiled and pure Python, counted by callgrind.
 
 ``instructions.py`` counts whole ticks; this script counts the pieces, on fixed data, both
-ways: the hull test of a hover plan, the exact check of a constrained plan (stationary points
-and the monotone test), the refinement of the paper's Fig. 2 curve (a path no bench tick
-takes: the monotone test decides every Flying Platform row there), the QP rows of a tick, and
-one Algorithm-1 solve of a 1 m step. Usage (from the repository root)::
+ways: one Algorithm-1 solve of a hover state (the unrefined hull proves its plan), the exact
+check of a constrained plan (stationary points and the monotone test), the refinement of the
+paper's Fig. 2 curve (a path no bench tick takes: the monotone test decides every Flying
+Platform row there), the QP rows of a tick, and one Algorithm-1 solve of a 1 m step. Usage (from the repository root)::
 
     .venv/bin/python benchmarks/kernel_costs.py [--json OUT]
 
@@ -68,7 +68,9 @@ def cases(native: bool) -> dict[str, Callable[[], Any]]:
     lo2, hi2 = np.array([-1.8]), np.array([8.0])
     rows = np.array([0])
     return {
-        "hull test, hover plan (9 rows)": lambda: problem._solve(hover, 0, max_iterations=2),
+        "Algorithm 1, hover state (the hull proves it)": lambda: problem._solve(
+            hover, 0, max_iterations=2
+        ),
         "exact check, 1 m step's plan": lambda: problem._check(coeffs),
         "refinement, Fig. 2 curve": lambda: kernel.refine(fig2, lo2, hi2, rows),
         "QP rows, 8 instants": lambda: problem._sampled_rows(times, base),
@@ -132,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.child is not None:
         return _child(*args.child)
     figures = measure()
-    print(f"{'case':<34}{'compiled':>12}{'python':>12}{'ratio':>8}")
+    print(f"{'case':<46}{'compiled':>12}{'python':>12}{'ratio':>8}")
     for case, d in figures.items():
-        print(f"{case:<34}{d['compiled']:>12,.0f}{d['python']:>12,.0f}"
+        print(f"{case:<46}{d['compiled']:>12,.0f}{d['python']:>12,.0f}"
               f"{d['python'] / d['compiled']:>8.1f}")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
