@@ -4,7 +4,8 @@
 ways: one Algorithm-1 solve of a hover state (the unrefined hull proves its plan), the exact
 check of a constrained plan (stationary points and the monotone test), the refinement of the
 paper's Fig. 2 curve (a path no bench tick takes: the monotone test decides every Flying
-Platform row there), the QP rows of a tick, and one Algorithm-1 solve of a 1 m step. Usage (from the repository root)::
+Platform row there), the QP rows of a tick, and one Algorithm-1 solve of a 1 m step. Usage
+(from the repository root)::
 
     .venv/bin/python benchmarks/kernel_costs.py [--json OUT]
 
