@@ -18,17 +18,26 @@ replaced by the hover trim before mapping (counted), a non-finite actuator value
 value of that actuator, and every value is clipped into its limits (a motor's ``[lower, upper]``,
 N — a multirotor rotor's ``[min_thrust_n, max_thrust_n]``, a fan's ``[0, T_max]``; a servo's,
 rad; counted). Nothing can reach an actuator as NaN or out of its limits.
+
+The tick's path (:meth:`ActuatorMap.for_model`'s maps): the map, the clamp and the controls are
+computed on Python floats, a few hundred operations instead of some thirty numpy calls on
+arrays of 3 to 16 values (issue 15). The Flying Platform's flap angles still come from one
+``numpy.arctan2`` call: numpy's vectorised arctan2 and ``math.atan2`` differ in the last bit
+for some inputs on this machine (AVX-512), and the commands must stay those of
+``FlyingPlatform.thrust_to_actuators`` bit for bit. A map given as a callable takes the general
+path (numpy, as before).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
+from numpy.lib.stride_tricks import as_strided
 
 from mpc.models.actuator_controls import N_CONTROLS, ActuatorLayout
 
@@ -43,9 +52,11 @@ ToInput = Callable[[FloatArray, FloatArray], npt.ArrayLike]
 __all__ = ["ActuatorCommand", "ActuatorMap"]
 
 
-@dataclass(frozen=True, slots=True)
-class ActuatorCommand:
+class ActuatorCommand(NamedTuple):
     """One tick's physical command.
+
+    Immutable, a ``NamedTuple`` rather than a frozen dataclass: one is built every tick, and a
+    frozen dataclass's ``__init__`` costs four times as much (issue 15).
 
     Attributes
     ----------
@@ -79,6 +90,12 @@ class ActuatorMap:
     to_input : callable, optional
         ``(motor_thrust_n, servo_rad) -> u``, the inverse of ``to_actuators`` (for
         :meth:`to_input`; replay and tests).
+    flap_ratios : tuple of 2 floats, optional
+        The Flying Platform's map on the scalar path: ``to_actuators`` is its
+        ``thrust_to_actuators`` with flap ratios ``(c_1, c_2)`` (:meth:`for_model`).
+    identity : bool
+        ``to_actuators`` is the identity (a multirotor: the motors are the inputs); the scalar
+        path.
     """
 
     def __init__(
@@ -90,6 +107,8 @@ class ActuatorMap:
         lower: npt.ArrayLike | None = None,
         upper: npt.ArrayLike | None = None,
         to_input: ToInput | None = None,
+        flap_ratios: tuple[float, float] | None = None,
+        identity: bool = False,
     ) -> None:
         m, s = layout.n_motors, layout.n_servos
         self.layout = layout
@@ -127,6 +146,43 @@ class ActuatorMap:
         self.clamped_controls = 0
         self._controls: FloatArray = np.zeros(2 * N_CONTROLS)
         self._encoded: ActuatorCommand | None = None
+        # The scalar path: limits, trim and scales as floats; the arctan2 buffers.
+        self._scalar = flap_ratios is not None or identity
+        if flap_ratios is not None and (m, s, self.n_inputs) != (3, 6, 9):
+            raise ValueError(
+                "flap_ratios: the Flying Platform's map has 9 inputs, 3 motors, 6 servos"
+            )
+        if identity and (s, self.n_inputs) != (0, m):
+            raise ValueError("identity: as many inputs as motors and no servo")
+        self._flap_ratios = (0.0, 0.0) if flap_ratios is None else flap_ratios
+        self._bounds = list(
+            zip(self.lower.tolist(), self.upper.tolist(), trim.tolist(), strict=True)
+        )
+        self._trim_list: list[float] = self.trim_u.tolist()
+        self._motor_scale = layout.motor_max_thrust_n.tolist()
+        self._servo_scale = layout.servo_limit_rad.tolist()
+        # The clamp's bounds within the controls' range [0, T_max], ±δ_max (for_model's are).
+        lo_m, hi_m = self.lower[:m], self.upper[:m]
+        lo_s, hi_s = self.lower[m:], self.upper[m:]
+        self._in_range = bool(
+            (lo_m >= 0.0).all()
+            and (hi_m <= layout.motor_max_thrust_n).all()
+            and (lo_s >= -layout.servo_limit_rad).all()
+            and (hi_s <= layout.servo_limit_rad).all()
+        )
+        self._controls_list = [0.0] * (2 * N_CONTROLS)
+        # Of the command last encoded (_encoded): whether _controls holds its controls, and
+        # whether _controls_list does (the scalar path fills the list, the array on demand).
+        self._array_filled = True
+        self._list_filled = False
+        # The thrust vectors T_i in one buffer and, as strided views of it, the arctan2's
+        # arguments: rows (T_i1), (T_i2) over rows (T_i3), (T_i3) (a stride of 0 repeats
+        # them), so that one call gives the flap-a and flap-b angles of the three fans.
+        self._thrust = np.zeros(9)
+        it = self._thrust.itemsize
+        self._atan_y = as_strided(self._thrust, (2, 3), (it, 3 * it), writeable=False)
+        self._atan_x = as_strided(self._thrust[2:], (2, 3), (0, 3 * it), writeable=False)
+        self._angles = np.zeros((2, 3))
 
     @classmethod
     def for_model(cls, model: Any) -> ActuatorMap:
@@ -145,6 +201,7 @@ class ActuatorMap:
                 lower=np.asarray(low, dtype=np.float64),
                 upper=high,
                 to_input=lambda motors, servos: np.array(motors, dtype=np.float64).reshape(n),
+                identity=True,
             )
         p = model.params
         thrust_to_actuators = model.thrust_to_actuators
@@ -161,6 +218,7 @@ class ActuatorMap:
             to_actuators=to_actuators,
             trim_u=model.trim_input(),
             to_input=lambda fan, flap: actuators_to_thrust(fan, np.reshape(flap, (3, 2))),
+            flap_ratios=(float(p.flap_ratio_c1), float(p.flap_ratio_c2)),
         )
 
     # ------------------------------------------------------------------ limits
@@ -212,6 +270,8 @@ class ActuatorMap:
         command : ActuatorCommand
             Finite and within the limits.
         """
+        if self._scalar and u.shape == self.trim_u.shape:
+            return self._command_scalar(u)
         if u.shape != self.trim_u.shape or not np.isfinite(u).all():
             self.nonfinite_inputs += 1
             u = self.trim_u
@@ -238,6 +298,79 @@ class ActuatorMap:
         m = self.n_motors
         return u, ActuatorCommand(value[:m], value[m:])
 
+    def _command_scalar(self, u: FloatArray) -> tuple[FloatArray, ActuatorCommand]:
+        """:meth:`command` of the maps of :meth:`for_model`, on floats; the controls encoded at
+        the same time (:meth:`controls` of the command returned is then a lookup)."""
+        values: list[float] = u.tolist()
+        if not all(map(math.isfinite, values)):
+            self.nonfinite_inputs += 1
+            u = self.trim_u
+            values = self._trim_list
+        sqrt = math.sqrt
+        if self.n_servos:  # the Flying Platform (Section V-A's map, as thrust_to_actuators)
+            self._thrust[:] = u
+            (a1, a2, a3), (b1, b2, b3) = np.arctan2(
+                self._atan_y, self._atan_x, out=self._angles
+            ).tolist()
+            c1, c2 = self._flap_ratios
+            t11, t12, t13, t21, t22, t23, t31, t32, t33 = values
+            actuators = [
+                sqrt(t11 * t11 + t12 * t12 + t13 * t13),
+                sqrt(t21 * t21 + t22 * t22 + t23 * t23),
+                sqrt(t31 * t31 + t32 * t32 + t33 * t33),
+                c1 * a1, c2 * b1, c1 * a2, c2 * b2, c1 * a3, c2 * b3,
+            ]  # fmt: skip
+        else:  # a multirotor: the rotor thrusts
+            actuators = list(values)
+        m = self.n_motors
+        out = self._controls_list
+        bounds = self._bounds
+        if self._in_range:
+            # The clamp and the controls in one pass (ActuatorLayout.encode's 2·T/T_max − 1 and
+            # δ/δ_max). Clamped within [0, T_max] and ±δ_max, a control is within ±1 (division
+            # is monotone): it needs no NaN test nor clip.
+            for k, scale in enumerate(self._motor_scale):
+                v = actuators[k]
+                lo, hi, _ = bounds[k]
+                if not lo <= v <= hi:  # also NaN
+                    v = actuators[k] = self._clamp(k, v)
+                out[k] = 2.0 * v / scale - 1.0
+            for j, scale in enumerate(self._servo_scale, m):
+                v = actuators[j]
+                lo, hi, _ = bounds[j]
+                if not lo <= v <= hi:
+                    v = actuators[j] = self._clamp(j, v)
+                out[N_CONTROLS - m + j] = v / scale
+        else:
+            for k, (lo, hi, _) in enumerate(bounds):
+                v = actuators[k]
+                if not lo <= v <= hi:
+                    actuators[k] = self._clamp(k, v)
+            for k, scale in enumerate(self._motor_scale):
+                c = 2.0 * actuators[k] / scale - 1.0
+                out[k] = -1.0 if c != c or c < -1.0 else 1.0 if c > 1.0 else c
+            for j, scale in enumerate(self._servo_scale):
+                c = actuators[m + j] / scale
+                out[N_CONTROLS + j] = 0.0 if c != c else -1.0 if c < -1.0 else 1.0 if c > 1.0 else c
+        value = np.array(actuators)
+        command = ActuatorCommand(value[:m], value[m:])
+        self._encoded = command
+        self._array_filled = False
+        self._list_filled = True
+        return u, command
+
+    def _clamp(self, k: int, v: float) -> float:
+        """Actuator ``k``'s value ``v`` off its limits (or NaN) → the value sent, counted: a
+        non-finite value takes the trim's, then it is clipped into the limits."""
+        lo, hi, trim = self._bounds[k]
+        if not math.isfinite(v):
+            v = trim
+            self.clamped_controls += 1
+        if v < lo or v > hi:
+            v = lo if v < lo else hi
+            self.clamped_controls += 1
+        return v
+
     def to_input(self, command: ActuatorCommand) -> FloatArray:
         """The model's input ``u`` that ``command`` makes (the inverse map; needs ``to_input``)."""
         if self._to_input is None:
@@ -253,13 +386,25 @@ class ActuatorMap:
         buffer: copy it to keep it past the next call). The record and the MAVLink output ask
         for the same command: encoded once."""
         if command is self._encoded:
+            if not self._array_filled:
+                self._controls[:] = self._controls_list
+                self._array_filled = True
             return self._controls
         self._encoded = command
         g0, g1 = self.layout.encode(command.motor_thrust_n, command.servo_rad)
         out = self._controls
         out[:N_CONTROLS] = g0
         out[N_CONTROLS:] = g1
+        self._array_filled = True
+        self._list_filled = False
         return out
+
+    def controls_list(self, command: ActuatorCommand) -> list[float]:
+        """:meth:`controls` as a list of 16 floats (the tick's: the map's own list when the
+        command came from :meth:`command`'s scalar path; read it before the next command)."""
+        if command is self._encoded and self._list_filled:
+            return self._controls_list
+        return list(self.controls(command).tolist())
 
     def decode(self, controls: npt.ArrayLike) -> ActuatorCommand:
         """The command that 16 controls stand for (``layout.decode``; a non-finite control

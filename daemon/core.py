@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -35,6 +35,11 @@ from daemon.config import ReferenceConfig
 from daemon.state import MAV_FRAME_LOCAL_NED, wrap_pi, yaw_fixed_frame
 from daemon.supervisor import Mode, Plausibility, Supervisor, Transition
 from daemon.ticklog import TickStatus
+
+# Enum members as globals for the tick (daemon.supervisor: an attribute lookup is dear).
+_WAIT_LINK, _ACTIVE, _HOLD, _FAILSAFE = Mode.WAIT_LINK, Mode.ACTIVE, Mode.HOLD, Mode.FAILSAFE
+_NO_SOLVE, _HOLD_STATUS = TickStatus.NONE, TickStatus.HOLD
+_F8 = np.dtype(np.float64)
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +51,22 @@ POSITION_TARGET_POSITION_IGNORE = 0b111
 """SET_POSITION_TARGET_LOCAL_NED ``type_mask`` bits: x, y, z ignored."""
 POSITION_TARGET_YAW_IGNORE = 1 << 10
 """SET_POSITION_TARGET_LOCAL_NED ``type_mask`` bit: yaw ignored."""
+
+_TICK_STATUS: dict[object, TickStatus] = {}
+"""``TickStatus.of`` by solution status, filled as they come (the tick's lookup)."""
+
+
+def _tick_status(status: object) -> TickStatus:
+    """``TickStatus.of(status)``, remembered (a dict lookup per tick, not a ``str()``)."""
+    try:
+        return _TICK_STATUS[status]
+    except KeyError:
+        code = TickStatus.of(status)
+        if len(_TICK_STATUS) < 64:  # an enum's members; not every object a double makes
+            _TICK_STATUS[status] = code
+        return code
+    except TypeError:  # an unhashable status (a test double's)
+        return TickStatus.of(status)
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,9 +85,11 @@ class Setpoint:
     yaw_rad: float
 
 
-@dataclass(frozen=True, slots=True)
-class TickResult:
+class TickResult(NamedTuple):
     """What one tick decided.
+
+    Immutable, a ``NamedTuple`` rather than a frozen dataclass: one is built every tick, and a
+    frozen dataclass's ``__init__`` costs four times as much (issue 15).
 
     Attributes
     ----------
@@ -124,9 +147,13 @@ class ControlCore:
         """Requested reference: NED position, zero velocity/roll/pitch/rates, unwrapped yaw."""
         self.reference_vector[0:3] = self.setpoint.position_ned_m
         self.reference_vector[8] = self.setpoint.yaw_rad
+        self._reference_yaw_rad = float(self.reference_vector[8])  # unwrapped, as a float
         self._x = np.zeros(12)
         self._x_ref = np.zeros(12)
+        self._x_error = np.zeros(12)
         self._frame = np.eye(12)
+        self._u9 = np.full(9, math.nan)  # a multirotor's N < 9 inputs, then NaN (the record's u)
+        self._n_inputs = int(actuators.n_inputs)  # what command() returns as u_applied
         self._last_step_s = -math.inf
         self._controller_ok = True
         self._plan_certified = False
@@ -175,6 +202,7 @@ class ControlCore:
         self.reference_vector[0:3] = setpoint.position_ned_m
         # Unwrapped: a set-point yaw from 3.1 to −3.1 rad is a small turn for the governor.
         self.reference_vector[8] = yaw_prev + wrap_pi(setpoint.yaw_rad - yaw_prev)
+        self._reference_yaw_rad = float(self.reference_vector[8])
         return True
 
     # ------------------------------------------------------------------ the tick
@@ -199,19 +227,26 @@ class ControlCore:
             Its age, s.
         link_up : bool
             The autopilot's HEARTBEAT is recent.
-        row : structured scalar of ``daemon.ticklog.TICK_DTYPE``
-            Filled with everything but ``sent``, ``latency_s``, timing and output status.
+        row : structured scalar of ``daemon.ticklog.TICK_DTYPE``, or ``daemon.ticklog.TickRow``
+            Filled with everything but ``sent``, ``latency_s``, timing and output status (a
+            ``TickRow`` is given this tick's arrays, not copies: pack it within the tick).
         """
         sup = self.supervisor
-        fresh = state is not None and sup.is_fresh(state_age_s)
+        # Supervisor.is_fresh, written out (the tick's).
+        fresh = (
+            state is not None
+            and state_age_s is not None
+            and (0.0 <= state_age_s <= sup.state_stale_s)
+        )
         implausible = None
         x = self._x
         if fresh:
             assert state is not None
-            yaw_fixed_frame(state, float(self.reference_vector[8]), self._x_ref, self._frame)
+            yaw_fixed_frame(state, self._reference_yaw_rad, self._x_ref, self._frame)
             # The deviation from the requested set-point, yaw-fixed frame (logged, checked).
-            np.dot(self._frame, self._x_ref - self.reference_vector, out=x)
-            implausible = self.plausibility.check(x)
+            np.subtract(self._x_ref, self.reference_vector, out=self._x_error)
+            self._frame.dot(self._x_error, out=x)
+            implausible = self.plausibility.check(x.tolist())
         transition = sup.update(
             now_s,
             link_up=link_up,
@@ -222,17 +257,17 @@ class ControlCore:
             inhibited=self.inhibited,
         )
         mode = sup.mode
-        if transition is not None and transition.new is Mode.FAILSAFE:
+        if transition is not None and transition.new is _FAILSAFE:
             self._last_step_s = -math.inf  # never resume an old prediction
             self.ctrl.reset()
-        status = TickStatus.NONE
+        status = _NO_SOLVE
         cost = solve_s = math.nan
         iterations = 0
         certified = False
         u = None
         effective = None
         self._plan_certified = False
-        if fresh and implausible is None and self.inhibited is None and mode is not Mode.WAIT_LINK:
+        if fresh and implausible is None and self.inhibited is None and mode is not _WAIT_LINK:
             try:
                 u, sol = self.ctrl.step(self._x_ref, self.reference_vector, frame=self._frame)
             except Exception:
@@ -244,34 +279,50 @@ class ControlCore:
             else:
                 self._controller_ok = True
                 self._last_step_s = now_s
-                status = TickStatus.of(sol.status)
-                cost = float(sol.cost)
-                solve_s = float(sol.solve_time_s)
-                iterations = int(sol.iterations)
-                certified = bool(sol.certified)
+                try:
+                    status = _TICK_STATUS[sol.status]
+                except (KeyError, TypeError):
+                    status = _tick_status(sol.status)
+                # Converted only when not already so (a builtin call costs more than a test).
+                cost, solve_s = sol.cost, sol.solve_time_s
+                iterations, certified = sol.iterations, sol.certified
+                if cost.__class__ is not float:
+                    cost = float(cost)
+                if solve_s.__class__ is not float:
+                    solve_s = float(solve_s)
+                if iterations.__class__ is not int:
+                    iterations = int(iterations)
+                if certified.__class__ is not bool:
+                    certified = bool(certified)
                 self._plan_certified = certified
                 effective = sol.effective_reference
         command = None
-        if sup.outputs_enabled:
+        if mode is _ACTIVE or mode is _HOLD:  # Supervisor.outputs_enabled
             if u is None and math.isfinite(self._last_step_s):
                 try:
                     u = self.ctrl.predicted_input(now_s - self._last_step_s)
-                    status = TickStatus.HOLD
+                    status = _HOLD_STATUS
                 except Exception:
                     self.controller_errors += 1
                     logger.exception("predicted_input raised")
             if u is not None:
-                u_applied, command = self.actuators.command(np.asarray(u, dtype=np.float64))
-                u_row = row["u"]  # 9 wide: a multirotor's N ≤ 8 inputs first, then NaN
-                u_row[: u_applied.shape[0]] = u_applied
-                u_row[u_applied.shape[0] :] = math.nan
-                row["actuators"] = self.actuators.controls(command)
+                if u.__class__ is not np.ndarray or u.dtype is not _F8:
+                    u = np.asarray(u, dtype=np.float64)
+                u_applied, command = self.actuators.command(u)
+                n = self._n_inputs  # 9 wide: a multirotor's N ≤ 8 inputs first, then NaN
+                if n == 9:
+                    row["u"] = u_applied
+                else:
+                    self._u9[:n] = u_applied
+                    self._u9[n:] = math.nan
+                    row["u"] = self._u9
+                row["actuators"] = self.actuators.controls_list(command)
         if command is None:
             row["u"] = math.nan
             row["actuators"] = math.nan
         row["t_s"] = now_s
-        row["mode"] = int(mode)
-        row["status"] = int(status)
+        row["mode"] = mode  # IntEnums: the record's integers
+        row["status"] = status
         row["certified"] = certified
         row["iterations"] = iterations
         row["solve_time_s"] = solve_s
@@ -285,4 +336,4 @@ class ControlCore:
             row["x"] = math.nan
         row["reference"] = self.reference_vector
         row["effective_reference"] = math.nan if effective is None else effective
-        return TickResult(mode, transition, command, mode is Mode.FAILSAFE)
+        return TickResult(mode, transition, command, mode is _FAILSAFE)

@@ -3,7 +3,8 @@
 :class:`ControlLoop` is the I/O shell around :class:`daemon.core.ControlCore`: on each tick it
 takes the freshest state (and its age) from the estimator, steps the core, sends the command
 through the :class:`daemon.output.Output` (or lets the output run its FAILSAFE), completes the
-tick record (timing, sent, latency, the output's status) and commits it, announces supervisor
+tick record (timing, sent, latency, the output's status; a :class:`daemon.ticklog.TickRow`, one
+packed struct in the recorder's ring) and commits it, announces supervisor
 transitions (log line and STATUSTEXT, through a token bucket), pings the systemd watchdog only
 for an on-time tick, and keeps the status period's statistics.
 
@@ -32,6 +33,7 @@ from daemon.recorder import Recorder
 from daemon.scheduler import DeadlineScheduler, LockstepTicker, TickTiming
 from daemon.state import EstimatorReset, StateEstimator, state_vector
 from daemon.supervisor import EventLimiter, Mode, Transition
+from daemon.ticklog import TickRow
 
 logger = logging.getLogger(__name__)
 
@@ -133,6 +135,7 @@ class ControlLoop:
         # 100 Hz must not flood the uplink with STATUSTEXT nor hide supervisor transitions.
         self._setpoint_events = EventLimiter(min_interval_s=1.0, burst=5)
         self._state_vec = np.zeros(12)
+        self._row = TickRow()  # this tick's record, packed into the recorder's ring at its end
         self.streaming_since_s = math.nan
         """Since when setpoints have been sent without a gap (monotonic s; NaN: not)."""
         self.last_tick_s = -math.inf
@@ -150,7 +153,7 @@ class ControlLoop:
         while True:
             timing = await ticker.wait()
             try:
-                self._tick(timing)
+                self.tick(timing)
             except Exception:  # the loop never dies of a tick
                 self.tick_errors += 1
                 if self.tick_errors <= 10 or self.tick_errors % 1000 == 0:
@@ -158,7 +161,8 @@ class ControlLoop:
                 if self._lockstep_ack is not None:  # the simulator must not wait on a failed tick
                     self._lockstep_ack(timing.index, timing.start_s)
 
-    def _tick(self, timing: TickTiming) -> None:
+    def tick(self, timing: TickTiming) -> None:
+        """One tick at ``timing`` (:meth:`run` calls it; benchmarks/daemon_ticks.py too)."""
         now = timing.start_s
         wall0 = self.perf_clock()
         self.last_tick_s = now
@@ -169,7 +173,7 @@ class ControlLoop:
         age = None if state is None else now - state.t_rx_s
         if state is not None:
             state_vector(state, self._state_vec)
-        row = self.recorder.next_row()
+        row = self._row
         result = self.core.tick(
             now,
             state=None if state is None else self._state_vec,
@@ -191,14 +195,15 @@ class ControlLoop:
         t_done = self.perf_clock()
         if sent:
             self.setpoints_sent += 1
-            if math.isnan(self.streaming_since_s):
+            if self.streaming_since_s != self.streaming_since_s:  # NaN: not streaming yet
                 self.streaming_since_s = now
         else:
             self.streaming_since_s = math.nan
         compute = t_done - wall0
         row["tick"] = timing.index
         row["sent"] = sent
-        row["missed"] = min(timing.missed, 65535)
+        missed = timing.missed
+        row["missed"] = missed if missed < 65535 else 65535
         row["lateness_s"] = timing.lateness_s
         row["compute_s"] = compute
         if not sent or state is None:
@@ -208,21 +213,25 @@ class ControlLoop:
         else:
             row["latency_s"] = t_done - self._state_wall_rx_s()
         self.output.fill_status(row, now)
-        self.recorder.commit()
+        self.recorder.commit_row(row)
         if not sent and self._lockstep_ack is not None:
             self._lockstep_ack(timing.index, now)
-        self._account(timing, compute, sent, float(row["solve_time_s"]))
+        self._account(timing, compute, sent, row["solve_time_s"])  # a float (the TickRow's)
 
     def _account(self, timing: TickTiming, compute: float, sent: bool, solve_s: float) -> None:
         """Statistics of the status period and the watchdog (only for an on-time tick)."""
         w = self.window
         w.count += 1
         w.sent += sent
-        w.late_sum += timing.lateness_s
-        w.late_max = max(w.late_max, timing.lateness_s)
-        w.compute_max = max(w.compute_max, compute)
-        if solve_s == solve_s:
-            w.solve_max = max(w.solve_max, solve_s)
+        late = timing.lateness_s
+        w.late_sum += late
+        # Comparisons, not max(): a builtin call per figure costs more than the rest.
+        if late > w.late_max:
+            w.late_max = late
+        if compute > w.compute_max:
+            w.compute_max = compute
+        if solve_s > w.solve_max:  # False for NaN (no solve)
+            w.solve_max = solve_s
         on_time = timing.missed == 0 and compute < self.period_s
         if not on_time:
             w.overruns += 1

@@ -10,7 +10,9 @@ injected ``sleep``, so a unit test drives it message by message.
 Incoming, from the configured autopilot system/component only:
 
 * ODOMETRY, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HIGHRES_IMU → the
-  :class:`~daemon.state.StateEstimator`; a read that brought new states calls
+  :class:`~daemon.state.StateEstimator` (ODOMETRY on the hot path: its frame checked by the
+  codec, not decoded, and only its fields the state needs unpacked: :class:`daemon.codec.RawFrame`,
+  :func:`daemon.codec.unpack_odometry`); a read that brought new states calls
   ``on_state(t_rx_s)`` once (the ticker's notify/observe: states in one read are coalesced),
   and an autopilot reboot (the estimator's judgement) asks for the streams again. The work of
   one call is bounded by the transport's read size (4096 bytes: at most 16 ODOMETRY, about
@@ -23,6 +25,14 @@ Incoming, from the configured autopilot system/component only:
 * PARAM_VALUE: the PX4 parameters the daemon's safety depends on
   (:mod:`daemon.px4_params`), read by :meth:`~MavlinkRole.params_loop` on link-up and after a
   reboot and handed to ``on_params``.
+
+Only COMMAND_ACK, PARAM_VALUE and a composite state's messages are decoded by pymavlink;
+ODOMETRY (every tick), TIMESYNC (ten a second), HEARTBEAT, SYSTEM_TIME and set-points are
+unpacked from their checked frames (their fields only), and every other known message is
+checked, recorded and not decoded. STATUSTEXT, TIMESYNC answers and the setpoints are packed
+in place (:class:`daemon.codec.FrameTemplate`), byte for byte pymavlink's; a tick's
+SET_ACTUATOR_CONTROL_TARGET groups 0 and 1 go out in one write. On link-up the streams the
+state does not use are turned off (:data:`UNUSED_STREAMS`).
 
 SET_POSITION_TARGET_LOCAL_NED addressed to us from a trusted source (``[mavlink]
 setpoint_sources``: by default the GCS 255/190 and the autopilot) is handed to
@@ -56,7 +66,15 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink
 
-from daemon.codec import CodecCounters, MavlinkCodec
+from daemon.codec import (
+    TIMESYNC,
+    CodecCounters,
+    FrameTemplate,
+    MavlinkCodec,
+    RawFrame,
+    unpack_odometry,
+    unpack_payload,
+)
 from daemon.config import MavlinkConfig, OffboardConfig
 from daemon.core import POSITION_TARGET_YAW_IGNORE
 from daemon.px4_params import WANTED, ParamReader
@@ -97,6 +115,31 @@ _TIMESYNC = mavlink.MAVLINK_MSG_ID_TIMESYNC
 _POSITION_TARGET = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 _SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
+_DECODED_IDS = frozenset((_COMMAND_ACK, _PARAM_VALUE))
+"""The messages the role handles as pymavlink messages (besides a composite state's)."""
+# Payloads in wire order, unpacked from their checked frames (daemon.codec.unpack_payload).
+_POSITION_TARGET_PAYLOAD = mavlink.MAVLink_set_position_target_local_ned_message.unpacker
+_HEARTBEAT_PAYLOAD = mavlink.MAVLink_heartbeat_message.unpacker
+_SYSTEM_TIME_PAYLOAD = mavlink.MAVLink_system_time_message.unpacker
+UNUSED_STREAMS = (
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    MSG_ATTITUDE_QUATERNION,
+    MSG_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD,
+    MSG_HIGHRES_IMU,
+    MSG_ODOMETRY,
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS,
+)
+"""Telemetry a PX4 streams on a companion's link by default (tens of Hz each: ATTITUDE alone is
+100 Hz) that the daemon does not read: those the state does not use
+(:meth:`MavlinkRole.unused_stream_ids`) are turned off on link-up, so the read callback and
+the .tlog carry what the state needs. The link is the daemon's alone (the port is opened
+exclusively), so no other reader loses them. The 1 Hz status messages stay (the .tlog keeps
+the battery, the estimator's status), as do HEARTBEAT, TIMESYNC (answered) and SYSTEM_TIME
+(the lockstep beacon)."""
+STREAM_OFF_US = -1.0
+"""MAV_CMD_SET_MESSAGE_INTERVAL's param2 that turns a stream off."""
 LOCKSTEP_ACK_NAME = b"lockstep"
 """NAMED_VALUE_INT name of the lockstep acknowledgement (docs/sitl.md, "Lockstep")."""
 
@@ -170,8 +213,9 @@ class MavlinkRole:
     healthy : callable
         ``healthy(now_s)``: whether the loop deserves a HEARTBEAT now.
     record : callable
-        ``record(frame, t_unix_s)`` for every frame received and accepted, and every frame
-        written (the link calls :meth:`frame_written`): the .tlog.
+        ``record(frame, t_unix_s)`` for every frame received and accepted, and every write
+        (one frame or several back to back; the link calls :meth:`frame_written`): the .tlog
+        (:meth:`daemon.recorder.Recorder.raw`).
     on_state : callable
         ``on_state(t_rx_s)`` after each new vehicle state (monotonic receive time, s).
     on_position_target : callable
@@ -263,7 +307,18 @@ class MavlinkRole:
         self.sysid = config.autopilot_system_id  # a companion speaks as its autopilot's system
         self.compid = config.component_id
         self.autopilot = (config.autopilot_system_id, config.autopilot_component_id)
-        self.codec = MavlinkCodec(system_id=self.sysid, component_id=self.compid, signing=signing)
+        # Decoded by pymavlink: only the messages handled as messages. ODOMETRY and TIMESYNC
+        # (each tick, ten a second) are checked and their fields unpacked on the hot path;
+        # every other known message is checked and recorded, never decoded (RawFrame).
+        decoded = set(_DECODED_IDS)
+        if config.state_source == "composite":
+            decoded |= {MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED, MSG_HIGHRES_IMU}
+        self.codec = MavlinkCodec(
+            system_id=self.sysid,
+            component_id=self.compid,
+            signing=signing,
+            raw_ids=frozenset(mavlink.mavlink_map) - decoded,
+        )
         self.signing = signing
         sources = config.trusted_setpoint_sources()
         self._trusted_exact = frozenset(s for s in sources if s[1] != 0)
@@ -307,13 +362,12 @@ class MavlinkRole:
         self.stream_results: dict[int, CommandResult] = {}
         self.rtt_s = math.nan
         self._timesync_sent_ns = 0
-        # SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, encoded once and refilled each tick.
-        self._actuator_msgs = [
-            self.codec.mav.set_actuator_control_target_encode(
-                0, g, self.autopilot[0], self.autopilot[1], [0.0] * 8
-            )
-            for g in (0, 1)
-        ]
+        # SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, packed in place each tick.
+        self._actuator_frames = FrameTemplate(
+            self.codec, mavlink.MAVLink_set_actuator_control_target_message, count=2
+        )
+        self._timesync_frame = FrameTemplate(self.codec, mavlink.MAVLink_timesync_message)
+        self._statustext_frame = FrameTemplate(self.codec, mavlink.MAVLink_statustext_message)
 
     # ================================================================= status
     @property
@@ -335,6 +389,11 @@ class MavlinkRole:
         if self.config.state_source == "odometry":
             return [MSG_ODOMETRY]
         return [MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED, MSG_HIGHRES_IMU]
+
+    def unused_stream_ids(self) -> list[int]:
+        """Message ids of :data:`UNUSED_STREAMS` the state does not use: turned off."""
+        used = self.stream_ids()
+        return [mid for mid in UNUSED_STREAMS if mid not in used]
 
     # ================================================================= input
     def on_connection(self, connected: bool) -> None:
@@ -367,6 +426,50 @@ class MavlinkRole:
         ap_sys, ap_comp = self.autopilot
         new_state = False
         for m in msgs:
+            if m.__class__ is RawFrame:  # not decoded (the hot path)
+                from_autopilot = m.system == ap_sys and m.component == ap_comp
+                mid = m.msg_id
+                frame = m.frame
+                fields = None
+                if from_autopilot and mid == MSG_ODOMETRY:
+                    fields = unpack_odometry(frame)
+                    ap_s: float | None = fields[0] * 1e-6
+                elif from_autopilot and mid == _SYSTEM_TIME:
+                    ap_s = unpack_payload(frame, _SYSTEM_TIME_PAYLOAD)[1] * 1e-3
+                else:
+                    ap_s = None
+                if sim is not None:
+                    # Lockstep: the message's own time is the clock (SimClock); stamps follow.
+                    if ap_s is not None:
+                        sim.advance(ap_s)
+                    t_rx_s = sim()
+                    wall = self._unix_clock()
+                record(frame, wall)
+                if fields is not None:
+                    est = self.estimator
+                    if est.update_odometry(fields, t_rx_s) is not None:
+                        new_state = True
+                        if est.reboots != self._reboots_seen:
+                            self._reboots_seen = est.reboots
+                            self._ask_autopilot()
+                elif from_autopilot and mid == _TIMESYNC:
+                    self._on_timesync_fields(*unpack_payload(frame, TIMESYNC))
+                elif from_autopilot and mid == _HEARTBEAT:
+                    custom_mode, mav_type, _, base_mode, _, _ = unpack_payload(
+                        frame, _HEARTBEAT_PAYLOAD
+                    )
+                    self._on_heartbeat_fields(mav_type, base_mode, custom_mode, t_rx_s)
+                elif from_autopilot and mid == _SYSTEM_TIME:
+                    if self._on_beacon is not None:
+                        self._on_beacon(t_rx_s)
+                elif mid == _POSITION_TARGET:
+                    (_, x, y, z, _, _, _, _, _, _, yaw, _, mask, target_sys, target_comp,
+                     to_frame) = unpack_payload(frame, _POSITION_TARGET_PAYLOAD)  # fmt: skip
+                    self._on_position_target_fields(
+                        (m.system, m.component), x, y, z, yaw, mask, target_sys, target_comp,
+                        to_frame,
+                    )  # fmt: skip
+                continue
             mid = m.get_msgId()
             from_autopilot = m.get_srcSystem() == ap_sys and m.get_srcComponent() == ap_comp
             if sim is not None:
@@ -407,7 +510,12 @@ class MavlinkRole:
             self._on_state(t_rx_s)
 
     def _on_heartbeat(self, m: Any, t_rx_s: float) -> None:
-        if m.type == MAV_TYPE_ONBOARD_CONTROLLER:
+        self._on_heartbeat_fields(int(m.type), int(m.base_mode), int(m.custom_mode), t_rx_s)
+
+    def _on_heartbeat_fields(
+        self, mav_type: int, base_mode: int, custom_mode: int, t_rx_s: float
+    ) -> None:
+        if mav_type == MAV_TYPE_ONBOARD_CONTROLLER:
             return
         if t_rx_s - self._hb_rx_s > self.link_timeout_s:
             if self._hb_rx_s > -math.inf:
@@ -423,8 +531,8 @@ class MavlinkRole:
             self._ask_autopilot()
         self._hb_lost = False
         self._hb_rx_s = t_rx_s
-        self.autopilot_armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-        self.autopilot_main_mode = (int(m.custom_mode) >> 16) & 0xFF
+        self.autopilot_armed = bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        self.autopilot_main_mode = (custom_mode >> 16) & 0xFF
 
     def _ask_autopilot(self) -> None:
         """Link up or a reboot: the streams and the parameters are to be asked for again."""
@@ -437,23 +545,41 @@ class MavlinkRole:
             self._params_read.set()
 
     def _on_timesync(self, m: Any) -> None:
-        if m.tc1 == 0:  # a request from the autopilot: answer with our clock
-            self.send(self.codec.mav.timesync_encode(self._clock_ns(), m.ts1))
-        elif m.ts1 == self._timesync_sent_ns:
-            self.rtt_s = (self._clock_ns() - m.ts1) * 1e-9
+        self._on_timesync_fields(int(m.tc1), int(m.ts1))
+
+    def _on_timesync_fields(self, tc1: int, ts1: int) -> None:
+        if tc1 == 0:  # a request from the autopilot: answer with our clock
+            self.link.write(self._timesync_frame.frame(self._clock_ns(), ts1))
+        elif ts1 == self._timesync_sent_ns:
+            self.rtt_s = (self._clock_ns() - ts1) * 1e-9
 
     def _on_position_target_msg(self, m: Any) -> None:
-        if m.target_system != self.sysid or m.target_component != self.compid:
+        self._on_position_target_fields(
+            (m.get_srcSystem(), m.get_srcComponent()),
+            float(m.x), float(m.y), float(m.z), float(m.yaw), int(m.type_mask),
+            int(m.target_system), int(m.target_component), int(m.coordinate_frame),
+        )  # fmt: skip
+
+    def _on_position_target_fields(
+        self,
+        src: tuple[int, int],
+        x: float,
+        y: float,
+        z: float,
+        yaw: float,
+        mask: int,
+        target_system: int,
+        target_component: int,
+        frame: int,
+    ) -> None:
+        if target_system != self.sysid or target_component != self.compid:
             return
-        src = (m.get_srcSystem(), m.get_srcComponent())
         if src not in self._trusted_exact and src[0] not in self._trusted_any_comp:
             self.untrusted_setpoints += 1
             self.last_untrusted_source = src
             return
-        mask = int(m.type_mask)
-        yaw = None if mask & POSITION_TARGET_YAW_IGNORE else float(m.yaw)
         self._on_position_target(
-            (float(m.x), float(m.y), float(m.z)), yaw, int(m.coordinate_frame), mask
+            (x, y, z), None if mask & POSITION_TARGET_YAW_IGNORE else yaw, frame, mask
         )
 
     # ================================================================= output
@@ -466,22 +592,25 @@ class MavlinkRole:
         return self.link.write(self.codec.encode(msg))
 
     def frame_written(self, frame: bytes) -> None:
-        """The link wrote ``frame`` whole (its ``on_written`` callback): record it."""
+        """The link wrote ``frame`` whole (its ``on_written`` callback): record it (a write
+        may hold several frames: the tick's setpoints; ``record`` takes them so)."""
         self._record(frame, self._unix_clock())
 
     def send_statustext(self, severity: int, text: str) -> None:
         """One STATUSTEXT (UTF-8, cut to 50 bytes), only while the device is open."""
         if self.link.connected:
-            self.send(
-                self.codec.mav.statustext_encode(severity, text.encode()[:STATUSTEXT_MAX_BYTES])
-            )
+            # pymavlink's statustext_encode and pack, in place (id and chunk_seq 0).
+            raw = text.encode()[:STATUSTEXT_MAX_BYTES]
+            self.link.write(self._statustext_frame.frame(severity, raw, 0, 0))
 
-    def send_actuator_targets(self, controls: npt.NDArray[np.float64], now_s: float) -> bool:
+    def send_actuator_targets(
+        self, controls: npt.NDArray[np.float64] | list[float], now_s: float
+    ) -> bool:
         """SET_ACTUATOR_CONTROL_TARGET groups 0 then 1 (controls 0–7, 8–15).
 
         Parameters
         ----------
-        controls : ndarray, shape (16,)
+        controls : ndarray (16,) or list of 16 floats
             Normalised controls, already mapped and clamped.
         now_s : float
             The tick's time, s (sent as ``time_usec``).
@@ -489,15 +618,16 @@ class MavlinkRole:
         Returns
         -------
         bool
-            Whether both frames were written.
+            Whether the frames were written: both in one write (one system call per tick on a
+            serial port; the link drops or queues them together).
         """
         t_us = int(now_s * 1e6)
-        ok = True
-        for g, msg in enumerate(self._actuator_msgs):
-            msg.time_usec = t_us
-            msg.controls = controls[8 * g : 8 * g + 8].tolist()
-            ok = self.send(msg) and ok
-        return ok
+        c = controls if isinstance(controls, list) else controls.tolist()
+        ap_sys, ap_comp = self.autopilot
+        frames = self._actuator_frames.frames(
+            (t_us, *c[:8], 0, ap_sys, ap_comp), (t_us, *c[8:], 1, ap_sys, ap_comp)
+        )
+        return self.link.write(frames)
 
     def send_lockstep_ack(self, tick: int, now_s: float) -> None:
         """Lockstep: tell the simulator a tick is done that sent no setpoint (WAIT_*, FAILSAFE,
@@ -578,7 +708,8 @@ class MavlinkRole:
                 )
 
     async def streams_loop(self) -> None:
-        """MAV_CMD_SET_MESSAGE_INTERVAL per state stream on link-up and after a reboot."""
+        """MAV_CMD_SET_MESSAGE_INTERVAL per state stream on link-up and after a reboot, then
+        interval −1 (off) for each of :meth:`unused_stream_ids`."""
         if not self.config.request_streams:
             return
         interval_us = 1e6 / self.config.stream_rate_hz
@@ -595,6 +726,18 @@ class MavlinkRole:
                         "stream %d at %.0f Hz: %s after %d tries",
                         mid,
                         1e6 / interval_us,
+                        "no ACK" if res.result is None else f"result {res.result}",
+                        res.attempts,
+                    )
+            for mid in self.unused_stream_ids():
+                res = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, mid, STREAM_OFF_US)
+                self.stream_results[mid] = res
+                if res.accepted:
+                    logger.info("stream %d: off", mid)
+                else:  # the link carries it still: harmless, it is recorded and ignored
+                    logger.info(
+                        "stream %d off: %s after %d tries",
+                        mid,
                         "no ACK" if res.result is None else f"result {res.result}",
                         res.attempts,
                     )

@@ -23,6 +23,7 @@ import numpy.typing as npt
 
 from daemon.actuators import ActuatorCommand, ActuatorMap
 from daemon.supervisor import Mode
+from daemon.ticklog import TickRow
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -73,19 +74,21 @@ class MavlinkOutput:
     actuators : ActuatorMap
         Encodes a command to the 16 normalised controls.
     send_targets : callable
-        ``(controls (16,), now_s) -> bool``: writes the two messages (the MAVLink role's).
+        ``(controls (16 floats), now_s) -> bool``: writes the two messages (the MAVLink
+        role's).
     """
 
     name = "mavlink"
 
     def __init__(
-        self, actuators: ActuatorMap, send_targets: Callable[[FloatArray, float], bool]
+        self, actuators: ActuatorMap, send_targets: Callable[[list[float], float], bool]
     ) -> None:
         self._actuators = actuators
         self._send_targets = send_targets
+        self._filled: TickRow | None = None
 
     def send(self, command: ActuatorCommand, now_s: float) -> bool:
-        return self._send_targets(self._actuators.controls(command), now_s)
+        return self._send_targets(self._actuators.controls_list(command), now_s)
 
     def failsafe(self, now_s: float) -> tuple[ActuatorCommand | None, bool]:
         return None, False
@@ -94,8 +97,12 @@ class MavlinkOutput:
         return None
 
     def fill_status(self, row: Any, now_s: float) -> None:
+        if row is self._filled:
+            return  # the loop's own TickRow keeps them: NaN already, and nobody else sets them
         for name in _STATUS_FIELDS:
             row[name] = math.nan
+        if row.__class__ is TickRow:
+            self._filled = row
 
     def stop(self) -> None:
         return None

@@ -6,11 +6,14 @@ reader are :mod:`daemon.ticklog`; this module writes it.
 Raw traffic (``mavlink.tlog``)
 ------------------------------
 pymavlink's telemetry-log format, readable by ``mavlogdump.py``: each frame, in both
-directions, preceded by an 8-byte big-endian timestamp in µs since the Unix epoch.
+directions, preceded by an 8-byte big-endian timestamp in µs since the Unix epoch (a write of
+several frames, the tick's two setpoints, is one item per frame, all with its timestamp).
 
 Threading
 ---------
-The tick fills a row of a preallocated ring (no allocation); the event loop hands the
+The tick's :class:`daemon.ticklog.TickRow` is packed into a preallocated ring with one
+``struct.pack_into`` (:meth:`Recorder.commit_row`; :meth:`Recorder.next_row` fills a ring row
+field by field, for tools and tests); the event loop hands the
 filled rows and the .tlog bytes to a writer thread every ``flush_period_s`` (``[recording]``,
 the daemon's ``recorder`` task; :meth:`Recorder.flush`, also called when the ring is full); the
 thread computes the CRCs, writes each hand-off at once with unbuffered ``write(2)`` calls and
@@ -71,9 +74,22 @@ import numpy as np
 import numpy.typing as npt
 
 from daemon.errors import DaemonError
-from daemon.ticklog import EVENTS_SUFFIX, FORMAT_VERSION, MAGIC, RECORD_SIZE, TICK_DTYPE
+from daemon.ticklog import EVENTS_SUFFIX, FORMAT_VERSION, MAGIC, RECORD_SIZE, TICK_DTYPE, TickRow
 
 logger = logging.getLogger(__name__)
+
+_STAMP = struct.Struct(">Q").pack
+"""A .tlog item's time stamp: µs since the Unix epoch, big-endian."""
+
+
+def _frame_size(data: bytes | bytearray, i: int) -> int:
+    """Length of the MAVLink frame at ``data[i]``, from its header (v2 with its signature, or
+    v1); the rest of ``data`` when the header is cut short."""
+    if i + 3 > len(data):
+        return len(data) - i
+    if data[i] == 0xFD:
+        return 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+    return 8 + data[i + 1]
 
 
 class RecorderError(DaemonError, OSError):
@@ -461,7 +477,11 @@ class Recorder:
         opener: Callable[[Path], LogFile] = open_log_file,
     ) -> None:
         self.directory = None if directory is None else Path(directory)
-        self._ring = np.zeros(ring_size, dtype=TICK_DTYPE)
+        # The ring's bytes are a bytearray (struct.pack_into's cheapest buffer); the records
+        # a structured view of them.
+        self._ring_bytes = bytearray(ring_size * RECORD_SIZE)
+        self._ring = np.frombuffer(self._ring_bytes, dtype=TICK_DTYPE)
+        self._ring_size = ring_size
         self._written = 0  # rows filled (monotone)
         self._handed = 0  # rows handed to the writer
         self._raw = bytearray()
@@ -540,6 +560,30 @@ class Recorder:
         """
         return self._ring[self._written % len(self._ring)]
 
+    def last_row(self) -> Any:
+        """A copy of the row last committed (tools and tests; not for the hot path)."""
+        return self._ring[(self._written - 1) % len(self._ring)].copy()
+
+    def commit_row(self, row: TickRow) -> None:
+        """Pack ``row`` into the ring as the next record and commit it: the daemon's tick
+        (one ``struct.pack_into``, instead of a numpy field assignment per value)."""
+        if self._tick is None:
+            return
+        n = self._ring_size
+        k = self._written % n
+        try:
+            row.pack_into(self._ring_bytes, k * RECORD_SIZE)
+        except (struct.error, OverflowError):
+            # A value numpy converts and struct refuses (a float beyond float32's range: inf
+            # in the record, as before): field by field.
+            ring_row = self._ring[k]
+            for name, value in row.items():
+                ring_row[name] = value
+        self._written += 1  # commit(), written out
+        if self._written - self._handed >= n:
+            self.overruns += 1
+            self.flush()
+
     def commit(self) -> None:
         """Mark the row from :meth:`next_row` as complete."""
         if self._tick is None:
@@ -562,11 +606,30 @@ class Recorder:
             self._event_count += 1
 
     def raw(self, frame: bytes | bytearray, t_unix_s: float) -> None:
-        """Append one MAVLink frame to the .tlog buffer (``t_unix_s``: wall time, s)."""
-        if self._tlog is not None:
-            self._raw += struct.pack(">Q", int(t_unix_s * 1e6))
-            self._raw += frame
+        """Append a MAVLink frame, or several back to back (one write of the link), to the
+        .tlog buffer, each frame its own item with the time stamp ``t_unix_s`` (wall, s)."""
+        if self._tlog is None:
+            return
+        raw = self._raw
+        stamp = _STAMP(int(t_unix_s * 1e6))
+        n = len(frame)
+        # _frame_size(frame, 0), written out (three calls a tick).
+        if frame[0] == 0xFD and n > 2:
+            size = 12 + frame[1] + (13 if frame[2] & 0x01 else 0)
+        else:
+            size = _frame_size(frame, 0)
+        if size >= n:  # one frame (the usual)
+            raw += stamp
+            raw += frame
             self._raw_frames += 1
+            return
+        i = 0
+        while i < n:
+            raw += stamp
+            raw += frame[i : i + size]
+            self._raw_frames += 1
+            i += size
+            size = _frame_size(frame, i)
 
     def flush(self) -> None:
         """Hand buffered rows and frames to the writer thread (cheap; call from the loop)."""

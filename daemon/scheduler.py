@@ -38,7 +38,7 @@ import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 logger = logging.getLogger(__name__)
 
@@ -48,9 +48,11 @@ LOCKSTEP_TIMEOUT_S = 1.0
 SleepUntil = Callable[[float], Awaitable[None]]
 
 
-@dataclass(frozen=True, slots=True)
-class TickTiming:
+class TickTiming(NamedTuple):
     """When a tick ran.
+
+    Immutable, a ``NamedTuple`` rather than a frozen dataclass: one is built every tick, and a
+    frozen dataclass's ``__init__`` costs four times as much (issue 15).
 
     Attributes
     ----------
@@ -66,7 +68,7 @@ class TickTiming:
         Deadlines skipped just before this tick.
     """
 
-    index: int
+    index: int  # type: ignore[assignment]  # a field, over tuple.index (never called on it)
     deadline_s: float
     start_s: float
     lateness_s: float

@@ -91,7 +91,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -106,6 +106,8 @@ MSG_ATTITUDE_QUATERNION = 31
 MSG_LOCAL_POSITION_NED = 32
 MSG_HIGHRES_IMU = 105
 _GYRO_BITS = 0b111000  # HIGHRES_IMU fields_updated: xgyro, ygyro, zgyro
+_ODOMETRY_FRAMES = frozenset((MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD))
+_ODOMETRY_CHILD_FRAMES = frozenset((MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD))
 
 CLOCK_TOLERANCE_S = 0.25
 """Autopilot vs receive clock advance between accepted states, absolute part, s."""
@@ -125,9 +127,11 @@ REJECTION_REASONS = (
 """Why a message or state is rejected (the keys of ``StateEstimator.rejected_by_reason``)."""
 
 
-@dataclass(frozen=True, slots=True)
-class VehicleState:
+class VehicleState(NamedTuple):
     """One complete vehicle state.
+
+    Immutable, a ``NamedTuple`` rather than a frozen dataclass: one is built every tick, and a
+    frozen dataclass's ``__init__`` costs four times as much (issue 15).
 
     Attributes
     ----------
@@ -272,10 +276,8 @@ def deviation_yaw_fixed(
 def state_vector(state: VehicleState, out: npt.NDArray[np.float64]) -> None:
     """Fill ``out`` (12,) with the absolute state: NED position m, NED velocity m/s, roll,
     pitch, yaw rad, FRD rates rad/s (the tick log's ``state`` layout)."""
-    out[0:3] = state.position_ned_m
-    out[3:6] = state.velocity_ned_m_s
-    out[6:9] = state.euler_rad
-    out[9:12] = state.rates_frd_rad_s
+    # One assignment (numpy converts the floats one by one: four slices cost twice as much).
+    out[:] = state.position_ned_m + state.velocity_ned_m_s + state.euler_rad + state.rates_frd_rad_s
 
 
 def yaw_fixed_frame(
@@ -308,20 +310,22 @@ def yaw_fixed_frame(
     yaw = float(state_abs[8])
     c, s = math.cos(yaw), math.sin(yaw)
     x_out[:] = state_abs
-    x_out[8] = reference_yaw_rad + wrap_pi(yaw - reference_yaw_rad)
-    for k in (0, 3):
-        frame_out[k, k] = c
-        frame_out[k, k + 1] = s
-        frame_out[k + 1, k] = -s
-        frame_out[k + 1, k + 1] = c
+    # wrap_pi(yaw − ψ_ref), written out (the tick's).
+    a = math.fmod(yaw - reference_yaw_rad + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    x_out[8] = reference_yaw_rad + (a - math.pi)
+    frame_out[0, 0] = frame_out[1, 1] = frame_out[3, 3] = frame_out[4, 4] = c
+    frame_out[0, 1] = frame_out[3, 4] = s
+    frame_out[1, 0] = frame_out[4, 3] = -s
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))
 
 
 def _unit(q: Any) -> tuple[float, float, float, float] | None:
-    w, x, y, z = (float(v) for v in q)
+    w, x, y, z = map(float, q)
     if not _finite(w, x, y, z):
         return None
     n = math.sqrt(w * w + x * x + y * y + z * z)
@@ -467,13 +471,20 @@ class StateEstimator:
             mid != MSG_HIGHRES_IMU
         ):
             return None
+        if mid == MSG_ODOMETRY:
+            m = msg
+            q1, q2, q3, q4 = map(float, m.q)
+            return self.update_odometry(
+                (int(m.time_usec), float(m.x), float(m.y), float(m.z), q1, q2, q3, q4,
+                 float(m.vx), float(m.vy), float(m.vz), float(m.rollspeed),
+                 float(m.pitchspeed), float(m.yawspeed), m.frame_id, m.child_frame_id,
+                 int(m.reset_counter)),
+                t_rx_s,
+            )  # fmt: skip
         self.received[mid] = self.received.get(mid, 0) + 1
         self.last_rx_s[mid] = t_rx_s
         state: VehicleState | None = None
-        if mid == MSG_ODOMETRY:
-            if self.source == "odometry":
-                state = self._odometry(msg, t_rx_s)
-        elif self.source == "composite":
+        if self.source == "composite":
             if mid == MSG_ATTITUDE_QUATERNION:
                 q = _unit((msg.q1, msg.q2, msg.q3, msg.q4))
                 rates = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
@@ -494,13 +505,48 @@ class StateEstimator:
                 state = self._composite(msg, t_rx_s)
         if state is None:
             return None
+        return self._take(state, t_rx_s)
+
+    def update_odometry(self, fields: tuple[Any, ...], t_rx_s: float) -> VehicleState | None:
+        """Take one ODOMETRY given as its fields (the hot path: no message object).
+
+        Parameters
+        ----------
+        fields : tuple
+            ``(time_usec, x, y, z, q1, q2, q3, q4, vx, vy, vz, rollspeed, pitchspeed,
+            yawspeed, frame_id, child_frame_id, reset_counter)``, ints and floats
+            (:func:`daemon.codec.unpack_odometry`).
+        t_rx_s : float
+            Its monotonic receive time, s.
+
+        Returns
+        -------
+        VehicleState or None
+            As :meth:`update`.
+        """
+        received = self.received
+        received[MSG_ODOMETRY] = received.get(MSG_ODOMETRY, 0) + 1
+        self.last_rx_s[MSG_ODOMETRY] = t_rx_s
+        if self.source != "odometry":
+            return None
+        state = self._odometry(fields, t_rx_s)
+        if state is None:
+            return None
+        return self._take(state, t_rx_s)
+
+    def _take(self, state: VehicleState, t_rx_s: float) -> VehicleState | None:
+        """The clock rules (module docstring) for a complete state: it is accepted or not."""
         # The clock rules; the first test is the common case.
-        d_ap_us = state.time_boot_us - self._base_us
+        base_us = self._base_us
+        d_ap_us = state.time_boot_us - base_us
         d_rx_s = t_rx_s - self._base_rx_s
         new_base = False
-        if self.lockstep and self._base_us >= 0 and d_ap_us >= 0:
+        tol = CLOCK_TOLERANCE_FRACTION * d_rx_s  # _consistent, written out
+        if tol < CLOCK_TOLERANCE_S:
+            tol = CLOCK_TOLERANCE_S
+        if self.lockstep and base_us >= 0 and d_ap_us >= 0:
             self.repeats += d_ap_us == 0  # lockstep: the clocks are decoupled, repeats are
-        elif not (self._base_us >= 0 and _consistent(d_ap_us, d_rx_s)):
+        elif not (base_us >= 0 and d_ap_us > 0 and abs(d_ap_us * 1e-6 - d_rx_s) <= tol):
             if not self._new_base(state.time_boot_us, t_rx_s, d_ap_us, d_rx_s):
                 return None
             new_base = True
@@ -562,28 +608,50 @@ class StateEstimator:
         self._reject("backward_clock" if d_ap_us < 0 else "late" if behind else "clock_jump")
         return False
 
-    def _odometry(self, msg: Any, t_rx_s: float) -> VehicleState | None:
-        if msg.frame_id not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD) or (
-            msg.child_frame_id not in (MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD)
-        ):
+    def _odometry(self, fields: tuple[Any, ...], t_rx_s: float) -> VehicleState | None:
+        (time_usec, x, y, z, qw, qx, qy, qz, vx, vy, vz, wp, wq, wr, frame_id, child_frame_id,
+         reset_counter) = fields  # fmt: skip
+        if frame_id not in _ODOMETRY_FRAMES or child_frame_id not in _ODOMETRY_CHILD_FRAMES:
             self._reject("bad_frame")
             return None
-        q = _unit(msg.q)
-        p = (float(msg.x), float(msg.y), float(msg.z))
-        v = (float(msg.vx), float(msg.vy), float(msg.vz))
-        w = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
-        if q is None:
-            self._reject(_quaternion_reason(msg.q))
+        # _unit, written out (the hot path): a non-finite component fails the norm test too.
+        norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if not abs(norm - 1.0) <= 0.1:
+            self._reject(_quaternion_reason((qw, qx, qy, qz)))
             return None
-        if not _finite(*p, *v, *w):
+        q = (qw / norm, qx / norm, qy / norm, qz / norm)
+        # The sum first (inf − inf is NaN): finite when every term is, unless finite terms
+        # overflowed, which _finite then tells apart.
+        if not math.isfinite(x + y + z + vx + vy + vz + wp + wq + wr) and not _finite(
+            x, y, z, vx, vy, vz, wp, wq, wr
+        ):
             self._reject("nonfinite")
             return None
-        if msg.child_frame_id == MAV_FRAME_BODY_FRD:
-            v = rotate_body_to_ned(q, v)
-        return VehicleState(
-            t_rx_s, int(msg.time_usec), p, v, q, euler_from_quaternion(*q), w,
-            int(msg.reset_counter),
-        )  # fmt: skip
+        # rotate_body_to_ned and euler_from_quaternion, written out on shared products: each
+        # product and sum is the same IEEE operation as theirs (x·y = y·x, x + y = y + x),
+        # so the results are theirs to the bit.
+        w, a, b, c = q
+        aa, bb, cc = a * a, b * b, c * c
+        ab, ac, bc, wa, wb, wc = a * b, a * c, b * c, w * a, w * b, w * c
+        r00 = 1 - 2 * (bb + cc)  # the rotation matrix's entries used twice
+        r10 = 2 * (ab + wc)
+        r21 = 2 * (bc + wa)
+        r22 = 1 - 2 * (aa + bb)
+        if child_frame_id == MAV_FRAME_BODY_FRD:
+            v = (
+                r00 * vx + 2 * (ab - wc) * vy + 2 * (ac + wb) * vz,
+                r10 * vx + (1 - 2 * (aa + cc)) * vy + 2 * (bc - wa) * vz,
+                2 * (ac - wb) * vx + r21 * vy + r22 * vz,
+            )
+        else:
+            v = (vx, vy, vz)
+        sin_pitch = 2.0 * (wb - ac)
+        euler = (
+            math.atan2(r21, r22),
+            math.asin(1.0 if sin_pitch > 1.0 else -1.0 if sin_pitch < -1.0 else sin_pitch),
+            math.atan2(r10, r00),
+        )
+        return VehicleState(t_rx_s, time_usec, (x, y, z), v, q, euler, (wp, wq, wr), reset_counter)
 
     def _composite(self, msg: Any, t_rx_s: float) -> VehicleState | None:
         p = (float(msg.x), float(msg.y), float(msg.z))

@@ -67,6 +67,13 @@ class Mode(enum.IntEnum):
     FAILSAFE = 4
 
 
+# The members as module globals for the per-tick code: an enum member's attribute lookup
+# costs about a thousand instructions on CPython 3.11, a global's under two hundred.
+_WAIT_LINK, _WAIT_STATE, _ACTIVE, _HOLD, _FAILSAFE = (
+    Mode.WAIT_LINK, Mode.WAIT_STATE, Mode.ACTIVE, Mode.HOLD, Mode.FAILSAFE
+)  # fmt: skip
+
+
 @dataclass(frozen=True, slots=True)
 class Transition:
     """One supervisor transition.
@@ -132,7 +139,10 @@ class Plausibility:
         Largest norm of the body rates, rad/s.
     """
 
-    __slots__ = ("max_position_error_m", "max_rate_rad_s", "max_speed_m_s", "max_tilt_rad")
+    __slots__ = (
+        "_inside_position", "_inside_rate", "_inside_speed", "max_position_error_m",
+        "max_rate_rad_s", "max_speed_m_s", "max_tilt_rad",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -149,6 +159,9 @@ class Plausibility:
         self.max_speed_m_s = float(max_speed_m_s)
         self.max_tilt_rad = float(max_tilt_rad)
         self.max_rate_rad_s = float(max_rate_rad_s)
+        self._inside_position = 0.99 * self.max_position_error_m**2
+        self._inside_speed = 0.99 * self.max_speed_m_s**2
+        self._inside_rate = 0.99 * self.max_rate_rad_s**2
 
     @classmethod
     def from_config(cls, cfg: SupervisorConfig) -> Plausibility:
@@ -175,6 +188,19 @@ class Plausibility:
             ``"speed 12.3 m/s > 5"`` or ``"roll rate nan"``.
         """
         x = deviation
+        x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x
+        # The common case first, decided without hypot: well inside every limit (the sums of
+        # squares 1 % below the squared limits, far beyond their rounding; NaN fails the
+        # test). Anywhere else, the exact tests below give the verdict.
+        if (
+            x0 * x0 + x1 * x1 + x2 * x2 <= self._inside_position
+            and x3 * x3 + x4 * x4 + x5 * x5 <= self._inside_speed
+            and x9 * x9 + x10 * x10 + x11 * x11 <= self._inside_rate
+            and -self.max_tilt_rad < x6 < self.max_tilt_rad
+            and -self.max_tilt_rad < x7 < self.max_tilt_rad
+            and -math.inf < x8 < math.inf
+        ):
+            return None
         # `not a <= b` is also true for NaN; hypot is inf or NaN if a component is.
         e = math.hypot(x[0], x[1], x[2])
         v = math.hypot(x[3], x[4], x[5])
@@ -341,7 +367,7 @@ class Supervisor:
     @property
     def outputs_enabled(self) -> bool:
         """Whether setpoints are sent in the current mode (ACTIVE and HOLD)."""
-        return self.mode is Mode.ACTIVE or self.mode is Mode.HOLD
+        return self.mode is _ACTIVE or self.mode is _HOLD
 
     def is_fresh(self, state_age_s: float | None) -> bool:
         """Whether a state of this age (s; None: no state yet) is fresh."""
@@ -393,45 +419,45 @@ class Supervisor:
         mode = self.mode
         new: Mode | None = None
         reason = ""
-        if inhibited is not None and mode in (Mode.ACTIVE, Mode.HOLD):
-            new, reason = Mode.FAILSAFE, f"refusing to fly: {inhibited}"
-        elif inhibited is not None and mode in (Mode.WAIT_STATE, Mode.FAILSAFE) and link_up:
+        if inhibited is not None and mode in (_ACTIVE, _HOLD):
+            new, reason = _FAILSAFE, f"refusing to fly: {inhibited}"
+        elif inhibited is not None and mode in (_WAIT_STATE, _FAILSAFE) and link_up:
             self.reason = f"refusing to fly: {inhibited}"  # announced by the loop's status
-        elif mode is Mode.WAIT_LINK:
+        elif mode is _WAIT_LINK:
             if link_up:
-                new, reason = Mode.WAIT_STATE, "autopilot heartbeat"
-        elif mode is Mode.WAIT_STATE:
+                new, reason = _WAIT_STATE, "autopilot heartbeat"
+        elif mode is _WAIT_STATE:
             if not link_up:
-                new, reason = Mode.WAIT_LINK, "link lost"
+                new, reason = _WAIT_LINK, "link lost"
             elif valid:
-                new, reason = Mode.ACTIVE, "fresh state"
-        elif mode is Mode.ACTIVE:
+                new, reason = _ACTIVE, "fresh state"
+        elif mode is _ACTIVE:
             if not fresh:
-                new, reason = Mode.HOLD, _stale_reason(state_age_s)
+                new, reason = _HOLD, _stale_reason(state_age_s)
             elif implausible is not None:
-                new, reason = Mode.HOLD, f"implausible state: {implausible}"
+                new, reason = _HOLD, f"implausible state: {implausible}"
             elif not controller_ok:
-                new, reason = Mode.HOLD, "controller failed"
+                new, reason = _HOLD, "controller failed"
             elif now_s - self.plan_s > self.plan_timeout_s:
                 age_ms = (now_s - self.plan_s) * 1e3
-                new, reason = Mode.HOLD, f"no certified plan for {age_ms:.0f} ms"
-        elif mode is Mode.HOLD:
+                new, reason = _HOLD, f"no certified plan for {age_ms:.0f} ms"
+        elif mode is _HOLD:
             if valid and controller_ok and plan_certified:
-                new, reason = Mode.ACTIVE, "state and plan ok"
+                new, reason = _ACTIVE, "state and plan ok"
             elif now_s - self.hold_since_s > self.hold_max_s:
-                new, reason = Mode.FAILSAFE, f"held {self.hold_max_s:.2f} s"
-        elif mode is Mode.FAILSAFE:
+                new, reason = _FAILSAFE, f"held {self.hold_max_s:.2f} s"
+        elif mode is _FAILSAFE:
             if not link_up:
-                new, reason = Mode.WAIT_LINK, "link lost"
+                new, reason = _WAIT_LINK, "link lost"
             elif valid and controller_ok and plan_certified:
-                new, reason = Mode.ACTIVE, "state and plan ok"
+                new, reason = _ACTIVE, "state and plan ok"
         if new is None:
             return None
         self.mode = new
         self.reason = reason
         self.transitions += 1
-        self.hold_since_s = now_s if new is Mode.HOLD else float("nan")
-        if new is Mode.ACTIVE:
+        self.hold_since_s = now_s if new is _HOLD else float("nan")
+        if new is _ACTIVE:
             self.plan_s = now_s  # the plan timer starts on entry
         return Transition(now_s, mode, new, reason)
 

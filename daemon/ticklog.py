@@ -113,6 +113,123 @@ TICK_DTYPE = np.dtype(
 )
 RECORD_SIZE = TICK_DTYPE.itemsize
 
+_STRUCT_CODES = {"<f8": "d", "<f4": "f", "|u1": "B", "<u2": "H", "<u4": "I"}
+#: Every field but ``crc`` as ``(name, width, little-endian dtype)``, width 0 for a scalar
+#: (:class:`TickRow`; an array field is packed as its bytes).
+_ROW_FIELDS: tuple[tuple[str, int, np.dtype[Any]], ...] = tuple(
+    (
+        name,
+        int(np.prod(TICK_DTYPE[name].shape)) if TICK_DTYPE[name].shape else 0,
+        TICK_DTYPE[name].base,
+    )
+    for name in TICK_DTYPE.names or ()
+    if name != "crc"
+)
+_ROW_STRUCT = struct.Struct(
+    "<"
+    + "".join(
+        f"{width * dtype.itemsize}s" if width else _STRUCT_CODES[dtype.str]
+        for _, width, dtype in _ROW_FIELDS
+    )
+)
+assert _ROW_STRUCT.size == RECORD_SIZE - 4, "TICK_DTYPE is packed, its crc last"
+
+
+def _field_bytes(value: Any, name: str) -> bytes:
+    """An array field's bytes from anything but an ndarray of its own dtype and width."""
+    width, dtype = _ARRAY_FIELDS[name]
+    if value.__class__ is float and value != value:
+        return _NAN_FILLED[name]
+    if value.__class__ is np.ndarray:
+        if value.shape != (width,):
+            raise ValueError(f"tick-log field {name}: shape {value.shape}, not ({width},)")
+        return bytes(value.astype(dtype).tobytes())  # another dtype: converted as numpy does
+    array = np.asarray(value, dtype=dtype)
+    if array.ndim:
+        if array.shape != (width,):
+            raise ValueError(f"tick-log field {name}: {array.shape[0]} values, not {width}")
+        return bytes(array.tobytes())
+    return bytes(np.full(width, array, dtype).tobytes())
+
+
+def _packer() -> Any:
+    """``pack(row, buffer, offset)``: one ``struct.pack_into`` of every field, written out from
+    :data:`_ROW_FIELDS` (straight-line code: a loop over the fields costs as much again)."""
+    args = []
+    for name, width, dtype in _ROW_FIELDS:
+        if not width:
+            args.append(f"row[{name!r}]")
+        else:
+            # An ndarray of the field's width (its dtype, or cast as numpy casts), NaN, or else.
+            nbytes = width * dtype.itemsize
+            args.append(
+                f"(b if (v := row[{name!r}]).__class__ is ndarray and v.dtype is _{dtype.char}"
+                f" and len(b := v.tobytes()) == {nbytes}"
+                f" else NAN_{name} if v.__class__ is float and v != v"
+                f" else LIST_{name}(*v) if v.__class__ is list and len(v) == {width}"
+                f" else field_bytes(v, {name!r}))"
+            )
+    source = (
+        "def pack(row, buffer, offset):\n    pack_into(buffer, offset, " + ", ".join(args) + ")\n"
+    )
+    scope: dict[str, Any] = {
+        "pack_into": _ROW_STRUCT.pack_into,
+        "ndarray": np.ndarray,
+        "field_bytes": _field_bytes,
+        **{f"NAN_{name}": blob for name, blob in _NAN_FILLED.items()},
+        **{
+            f"LIST_{name}": struct.Struct(f"<{width}{_STRUCT_CODES[dtype.str]}").pack
+            for name, (width, dtype) in _ARRAY_FIELDS.items()
+        },
+        "_d": np.dtype("<f8"),
+        "_f": np.dtype("<f4"),
+    }
+    exec(compile(source, "<daemon.ticklog._packer>", "exec"), scope)
+    return scope["pack"]
+
+
+class TickRow(dict[str, Any]):
+    """One tick's record as the daemon fills it, packed into a :data:`TICK_DTYPE` row at once.
+
+    ``row[name] = value`` as on a structured scalar of :data:`TICK_DTYPE` (so the control core
+    fills either), but the values are kept, not converted: a scalar, or for an array field a
+    float (every element) or an ndarray or sequence of its width. They are read by
+    :meth:`pack_into`, which must run before any array given is changed (the daemon packs at
+    the end of the tick that filled it). Every field starts at 0 and keeps its last value.
+    The ``crc`` field is not the row's: the recorder's writer computes it.
+    """
+
+    __slots__ = ()
+
+    def __init__(self) -> None:
+        super().__init__((name, 0) for name, _, _ in _ROW_FIELDS)
+
+    def pack_into(self, buffer: Any, offset: int) -> None:
+        """Pack every field but ``crc`` into ``buffer[offset:offset + RECORD_SIZE - 4]``,
+        little-endian, with one ``struct.pack_into`` (an array field as its bytes, converted
+        as numpy assigns it: float64 to float32 rounds to nearest).
+
+        Raises
+        ------
+        ValueError
+            A field unknown to :data:`TICK_DTYPE` was set, or an array of another width.
+        struct.error, OverflowError
+            A scalar does not fit its field (an integer out of range, a float beyond float32).
+        """
+        if len(self) != len(_ROW_FIELDS):
+            unknown = sorted(set(self) - {name for name, _, _ in _ROW_FIELDS})
+            raise ValueError(f"unknown tick-log fields: {unknown}")
+        _pack(self, buffer, offset)
+
+
+_NAN_FILLED = {
+    name: np.full(width, np.nan, dtype).tobytes() for name, width, dtype in _ROW_FIELDS if width
+}
+"""An array field's bytes when NaN fills it (no value this tick)."""
+_ARRAY_FIELDS = {name: (width, dtype) for name, width, dtype in _ROW_FIELDS if width}
+_pack = _packer()
+
+
 #: Fields added after format 1's first dtype (the CAN status, issue 6): a log written before
 #: them reads with these set to NaN (:func:`read_tick_log`).
 CAN_STATUS_FIELDS = ("esc_rpm", "esc_current_a", "esc_age_s", "servo_position_rad", "servo_age_s")

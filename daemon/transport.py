@@ -5,12 +5,13 @@ the driver has it — the FTDI 16 ms latency timer otherwise bunches messages), 
 file descriptor is watched with ``loop.add_reader``; reads and writes are ``os.read`` /
 ``os.write`` on the non-blocking descriptor, never pyserial's blocking calls.
 
-Writes never block: a frame is written at once when the kernel buffer has room, else
-queued (bounded, in bytes) and drained by ``loop.add_writer``. When the queue is full the
-oldest whole frames are dropped and counted — a late setpoint is worth less than a new
-one — but a frame already partly written is always finished, so the byte stream stays
-framed. ``on_written(frame)`` is called when a frame's last byte has gone to the device, so a
-recording made there holds exactly what was sent (not what was queued and later dropped);
+Writes never block: a write (one frame, or several whole frames back to back: a tick's two
+setpoints, one system call) goes out at once when the kernel buffer has room, else is queued
+(bounded, in bytes) and drained by ``loop.add_writer``. When the queue is full the oldest whole
+writes are dropped and counted — a late setpoint is worth less than a new one — but a write
+already partly out is always finished, so the byte stream stays framed. ``on_written(frame)``
+is called when a write's last byte has gone to the device, so a recording made there holds
+exactly what was sent (not what was queued and later dropped);
 :meth:`SerialTransport.drain` lets a stopping daemon send what is queued before it closes.
 
 When the device vanishes (read error, EOF, write error: a USB adapter unplugged, a pty
@@ -263,7 +264,7 @@ class SerialTransport:
         Parameters
         ----------
         frame : bytes
-            A complete MAVLink frame.
+            A complete MAVLink frame, or several back to back (queued and dropped together).
 
         Returns
         -------

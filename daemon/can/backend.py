@@ -43,6 +43,7 @@ from daemon.can.transport import CanTransport, open_bus
 from daemon.config import CanConfig
 from daemon.errors import ConfigError, LinkError
 from daemon.supervisor import Mode
+from daemon.ticklog import TICK_DTYPE
 from mpc.models.actuator_controls import ActuatorLayout
 
 logger = logging.getLogger(__name__)
@@ -144,6 +145,7 @@ class CanBackend:
         self.zero_command = zero_command(m, s)
         # The latest esc.Status and actuator.Status, copied into each tick record.
         self._esc_rpm = np.full(m, math.nan)
+        self._record_pads: dict[str, FloatArray] = {}
         self._esc_current_a = np.full(m, math.nan)
         self._esc_age_s = np.full(m, math.nan)
         self._servo_position_rad = np.full(s, math.nan)
@@ -287,10 +289,11 @@ class CanBackend:
             esc_age_s=self._esc_age_s,
             servo_position_rad=self._servo_position_rad,
         )
-        _put(row, "esc_rpm", self._esc_rpm)
-        _put(row, "esc_current_a", self._esc_current_a)
-        _put(row, "esc_age_s", self._esc_age_s)
-        _put(row, "servo_position_rad", self._servo_position_rad)
+        pads = self._record_pads
+        _put(row, "esc_rpm", self._esc_rpm, pads)
+        _put(row, "esc_current_a", self._esc_current_a, pads)
+        _put(row, "esc_age_s", self._esc_age_s, pads)
+        _put(row, "servo_position_rad", self._servo_position_rad, pads)
 
     # ------------------------------------------------------------------ status
     def node_status(self, now_s: float, *, health: int, mode: int, sub_mode: int) -> bool:
@@ -359,12 +362,17 @@ class CanBackend:
         )
 
 
-def _put(row: Any, name: str, values: FloatArray) -> None:
-    """``values`` into the record field ``name``: as many as fit, the rest NaN."""
-    field = row[name]
-    if field.shape == values.shape:
+def _put(row: Any, name: str, values: FloatArray, pads: dict[str, FloatArray]) -> None:
+    """``values`` into the record field ``name``: as many as fit, the rest NaN (through a
+    buffer of the field's width in ``pads`` when the widths differ; the record is given the
+    array, a ``daemon.ticklog.TickRow`` packs it within the tick)."""
+    width = TICK_DTYPE[name].shape[0]
+    if values.shape == (width,):
         row[name] = values
         return
-    n = min(field.shape[0], values.shape[0])
-    field[:] = math.nan
-    field[:n] = values[:n]
+    pad = pads.get(name)
+    if pad is None:
+        pad = pads[name] = np.full(width, math.nan)
+    n = min(width, values.shape[0])
+    pad[:n] = values[:n]
+    row[name] = pad

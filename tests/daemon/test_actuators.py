@@ -185,3 +185,62 @@ def test_limits_and_trim_are_checked() -> None:
         ActuatorMap(**{**ok, "trim_u": np.array([1.0, math.nan, 0.0])})  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="no inverse"):
         ActuatorMap(**ok).to_input(ActuatorCommand(np.ones(2), np.zeros(1)))  # type: ignore[arg-type]
+
+
+def _general(m: ActuatorMap) -> ActuatorMap:
+    """The same map on the general (numpy) path: its callable, limits and trim."""
+    return ActuatorMap(
+        layout=m.layout, to_actuators=m._to_actuators, trim_u=m.trim_u, lower=m.lower,
+        upper=m.upper,
+    )  # fmt: skip
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    model=st.sampled_from([FP, X500, HEXA]),
+    scale=st.sampled_from([0.1, 1.0, 4.0, 1e3]),
+    noise=st.lists(st.floats(-3.0, 3.0), min_size=9, max_size=9),
+    bad=st.sampled_from([None, math.nan, math.inf, -math.inf, 1e300]),
+    widen=st.booleans(),
+)
+def test_the_scalar_path_is_the_numpy_path_bit_for_bit(
+    model: Any, scale: float, noise: list[float], bad: float | None, widen: bool
+) -> None:
+    """The tick's scalar map, clamp and controls (for_model's maps, issue 15) give what the
+    general numpy path gives, to the bit: commands, controls, the input applied and the
+    counters, inside and outside the limits, with non-finite inputs, and with limits wider
+    than the controls' range (the controls' clip then matters)."""
+    fast = ActuatorMap.for_model(model)
+    if widen:
+        kind = {"flap_ratios": fast._flap_ratios} if fast.n_servos else {"identity": True}
+        fast = ActuatorMap(
+            layout=fast.layout, to_actuators=fast._to_actuators, trim_u=fast.trim_u,
+            lower=fast.lower - 1.0, upper=fast.upper * 1.5, **kind,
+        )  # fmt: skip
+    slow = _general(fast)
+    n = fast.n_inputs
+    u = fast.trim_u + scale * np.array(noise[:n])
+    if bad is not None:
+        u[len(noise) % n] = bad
+    with np.errstate(over="ignore"):
+        u_fast, c_fast = fast.command(u.copy())
+        u_slow, c_slow = slow.command(u.copy())
+    np.testing.assert_array_equal(u_fast, u_slow)
+    np.testing.assert_array_equal(c_fast.motor_thrust_n, c_slow.motor_thrust_n)
+    np.testing.assert_array_equal(c_fast.servo_rad, c_slow.servo_rad)
+    np.testing.assert_array_equal(fast.controls(c_fast), slow.controls(c_slow))
+    assert fast.controls_list(c_fast) == slow.controls(c_slow).tolist()
+    assert (fast.nonfinite_inputs, fast.clamped_controls) == (
+        slow.nonfinite_inputs,
+        slow.clamped_controls,
+    )
+
+
+def test_controls_of_another_command_are_encoded_and_the_tick_s_list_is_its_own() -> None:
+    m = ActuatorMap.for_model(FP)
+    _, tick = m.command(FP.trim_input())
+    listed = m.controls_list(tick)
+    assert m.controls_list(tick) is listed  # the tick's: a lookup
+    other = ActuatorCommand(np.full(3, 10.0), np.zeros(6))
+    np.testing.assert_allclose(m.controls(other)[:3], -0.5)
+    assert m.controls_list(tick) == m.controls(tick).tolist()  # encoded again, not stale

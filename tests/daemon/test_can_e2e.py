@@ -118,8 +118,15 @@ def _check_bounds(f: CanFlight) -> None:
         assert "CAN bus lost" in f.stderr
         sent = sent[: len(cmds)]
     n, cmds_motor, cmds_servo = len(sent), cmds.motor_control, cmds.servo_rad
-    assert (cmds.motor_raw[n:] == 0).all()
-    tail = cmds_servo[n:]
+    cut = 0
+    if n and not np.isfinite(cmds_servo[n - 1]).all():
+        # The first race, cutting the last answer between its RawCommand and its
+        # ArrayCommand (two writes on the slcan pty): that tick is not compared.
+        assert "CAN bus lost" in f.stderr, f.stderr[-2000:]
+        n, cut = n - 1, 1
+        sent = sent[:n]
+    assert (cmds.motor_raw[n + cut :] == 0).all()
+    tail = cmds_servo[n + cut :]
     assert (np.isnan(tail) | (tail == 0.0)).all()
     assert np.isfinite(cmds_servo[:n]).all() and (np.abs(cmds_servo[:n]) <= LIMIT).all()
     assert cmds_motor[:n] == pytest.approx(sent["actuators"][:, :3], abs=2e-4)

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.generator.mavcrc import x25crc_slow as x25crc
 
-from daemon.codec import MavlinkCodec
+from daemon.codec import FrameTemplate, MavlinkCodec, RawFrame, unpack_odometry, x25_crc
+from daemon.signing import Signing
 
 _sender = mavlink.MAVLink(None, 1, 1)
 
@@ -126,3 +129,128 @@ def test_encode_advances_sequence_and_roundtrips() -> None:
     assert codec.counters.frames_out == 300
     back = MavlinkCodec(system_id=1, component_id=1).feed(b"".join(frames))
     assert len(back) == 300 and back[7].controls == [0.5] * 8
+
+
+# ===================================================================== the hot path (issue 15)
+_odo_sender = mavlink.MAVLink(None, 1, 1)
+_finite = st.floats(-1e6, 1e6, width=32)
+_any32 = _finite | st.sampled_from([math.nan, math.inf, -math.inf, 0.0])
+
+
+def _odometry_frame(values: list[float], tail: tuple[int, int, int], cov: float) -> bytes:
+    m = _odo_sender.odometry_encode(
+        123_456_789, tail[0], tail[1], *values[:3], values[3:7], *values[7:13], [cov] * 21,
+        [cov] * 21, tail[2], 0, 0,
+    )  # fmt: skip
+    frame = bytes(m.pack(_odo_sender))
+    _odo_sender.seq = (_odo_sender.seq + 1) % 256
+    return frame
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(_any32, min_size=13, max_size=13),
+    st.tuples(st.sampled_from([0, 1, 20]), st.sampled_from([0, 1, 12]), st.integers(0, 255)),
+    st.sampled_from([0.0, math.nan, 1.5]),
+)
+def test_a_raw_odometry_is_what_pymavlink_decodes(
+    values: list[float], tail: tuple[int, int, int], cov: float
+) -> None:
+    """Checked as pymavlink checks it and unpacked to pymavlink's values, whatever MAVLink 2
+    cut off the end of the payload (zero covariances, frame ids, counter)."""
+    frame = _odometry_frame(values, tail, cov)
+    (raw,) = MavlinkCodec(system_id=1, component_id=191, raw_ids={331}).feed(frame)
+    (msg,) = MavlinkCodec(system_id=1, component_id=191).feed(frame)
+    assert isinstance(raw, RawFrame) and raw.frame == bytes(msg.get_msgbuf())
+    assert (raw.msg_id, raw.system, raw.component) == (331, 1, 1)
+    expected = (
+        msg.time_usec, msg.x, msg.y, msg.z, *msg.q, msg.vx, msg.vy, msg.vz, msg.rollspeed,
+        msg.pitchspeed, msg.yawspeed, msg.frame_id, msg.child_frame_id, msg.reset_counter,
+    )  # fmt: skip
+    got = unpack_odometry(raw.frame)
+    assert len(got) == len(expected)
+    assert all(a == b or (a != a and b != b) for a, b in zip(got, expected, strict=True))
+
+
+def test_a_raw_frame_with_a_bad_crc_or_flags_is_refused_and_rescanned() -> None:
+    good = _odometry_frame([0.1] * 13, (1, 12, 0), math.nan)
+    bad_crc = bytearray(good)
+    bad_crc[20] ^= 0x01
+    bad_flags = bytearray(good)
+    bad_flags[2] = 0x02  # an incompat flag nobody knows
+    for broken in (bytes(bad_crc), bytes(bad_flags)):
+        codec = MavlinkCodec(system_id=1, component_id=191, raw_ids={331})
+        got = codec.feed(broken + good)
+        assert [type(m) for m in got] == [RawFrame] and got[0].frame == good
+        assert codec.counters.crc_errors >= 1 and codec.counters.frames_ok == 1
+
+
+def test_a_raw_frame_split_across_reads() -> None:
+    frames = [_odometry_frame([0.1 * k] * 13, (1, 12, k), math.nan) for k in range(4)]
+    stream = b"".join(frames)
+    codec = MavlinkCodec(system_id=1, component_id=191, raw_ids={331})
+    got: list[Any] = []
+    for i in range(0, len(stream), 97):
+        got += codec.feed(stream[i : i + 97])
+    assert [m.frame for m in got] == frames and codec.buffered == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 2**64 - 1),
+            st.lists(st.sampled_from([0.0, -0.0, 0.5, -1.0, 1.0, 1e-30]), min_size=16, max_size=16),
+            st.integers(0, 255),
+            st.integers(0, 255),
+        ),
+        min_size=1,
+        max_size=4,
+    ),
+    st.booleans(),
+)
+def test_frame_templates_pack_what_pymavlink_packs(
+    ticks: list[tuple[int, list[float], int, int]], signed: bool
+) -> None:
+    """Byte for byte ``codec.encode(msg)``'s frames, joined (sequence numbers, MAVLink 2's cut
+    of trailing zeros, signatures), for the tick's pair and for one frame."""
+    key = bytes(range(32))
+
+    def codec() -> MavlinkCodec:
+        signing = Signing(key, unix_clock=lambda: 1.7e9) if signed else None
+        return MavlinkCodec(system_id=1, component_id=191, signing=signing)
+
+    ref, ours = codec(), codec()
+    pair = FrameTemplate(ours, mavlink.MAVLink_set_actuator_control_target_message, count=2)
+    sync = FrameTemplate(ours, mavlink.MAVLink_timesync_message)
+    text = FrameTemplate(ours, mavlink.MAVLink_statustext_message)
+    for t_us, controls, system, component in ticks:
+        expected = b"".join(
+            ref.encode(
+                ref.mav.set_actuator_control_target_encode(
+                    t_us, g, system, component, controls[8 * g : 8 * g + 8]
+                )
+            )
+            for g in (0, 1)
+        )
+        got = pair.frames(
+            (t_us, *controls[:8], 0, system, component),
+            (t_us, *controls[8:], 1, system, component),
+        )
+        assert got == expected
+        tc1 = t_us >> 1
+        assert sync.frame(tc1, t_us >> 2) == ref.encode(ref.mav.timesync_encode(tc1, t_us >> 2))
+        words = f"ihmpcd: setpoint {controls[0]:.2f} ".encode() * (1 + system % 4)
+        raw = words[:50]
+        assert text.frame(system % 8, raw, 0, 0) == ref.encode(
+            ref.mav.statustext_encode(system % 8, raw)
+        )
+    assert ours.counters.frames_out == ref.counters.frames_out and ours.mav.seq == ref.mav.seq
+
+
+def test_x25_crc_is_pymavlinks() -> None:
+    frame = _odometry_frame([0.3] * 13, (1, 12, 0), math.nan)
+    crc = x25crc(frame[1:-2])
+    crc.accumulate(bytes((mavlink.MAVLink_odometry_message.crc_extra,)))
+    assert x25_crc(frame[1:-2], mavlink.MAVLink_odometry_message.crc_extra) == crc.crc
+    assert crc.crc == frame[-2] | frame[-1] << 8

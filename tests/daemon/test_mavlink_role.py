@@ -271,11 +271,14 @@ def test_composite_source_streams_and_state() -> None:
 
 def test_streams_on_link_up_and_again_after_a_reboot() -> None:
     rig = Rig()
-    rig.acks[MAV_CMD_SET_MESSAGE_INTERVAL] = [0] * 10
+    rig.acks[MAV_CMD_SET_MESSAGE_INTERVAL] = [0] * 40
     ap = rig.autopilot
 
+    def state_requests() -> list[Any]:
+        return [m for m in rig.of_type("COMMAND_LONG") if m.param2 > 0]
+
     def requests() -> int:
-        return len(rig.of_type("COMMAND_LONG"))
+        return len(state_requests())
 
     async def main() -> None:
         task = asyncio.create_task(rig.role.streams_loop())
@@ -301,11 +304,20 @@ def test_streams_on_link_up_and_again_after_a_reboot() -> None:
             await task
 
     asyncio.run(main())
-    cmds = rig.of_type("COMMAND_LONG")
+    cmds = state_requests()
     assert len(cmds) == 3
     for m in cmds:
         assert (m.target_system, m.target_component) == AUTOPILOT
         assert (m.command, m.confirmation, m.param1, m.param2) == (511, 0, 331, 10_000)
+    # After each: the streams the state does not use, off (interval -1), ODOMETRY not among
+    # them; nothing else is asked for.
+    unused = rig.role.unused_stream_ids()
+    assert MSG_ODOMETRY not in unused and 30 in unused  # ATTITUDE, 100 Hz on a PX4
+    everything = rig.of_type("COMMAND_LONG")
+    first_round = everything[: 1 + len(unused)]
+    assert [m.param1 for m in first_round] == [331, *unused]
+    assert all((m.command, m.param2) == (511, -1) for m in first_round[1:])
+    assert all(m.param2 in (-1, 10_000) for m in everything)
     assert rig.states == [101.01, 101.02, 104.6]
     assert rig.role.estimator.reboots == 1
     res = rig.role.stream_results[MSG_ODOMETRY]
@@ -478,10 +490,24 @@ def test_actuator_targets_two_frames_groups_0_and_1() -> None:
         assert m.controls == pytest.approx(c[8 * g : 8 * g + 8], abs=1e-7)
         assert (m.target_system, m.target_component) == AUTOPILOT
     assert [m.get_seq() for m in msgs] == [0, 1, 2, 3]
-    assert [f for f, _ in rig.records] == rig.link.written  # every sent frame recorded
+    # One write per tick, both groups, recorded as written (the recorder splits it into the
+    # .tlog's items: tests/daemon/test_recorder.py).
+    assert len(rig.link.written) == 2
+    assert [f for f, _ in rig.records] == rig.link.written
+    # Byte for byte what pymavlink packs.
+    mav = common.MAVLink(None, *US)
+    packed = b""
+    for c, t_us in ((controls, 12_345_678), (controls2, 12_355_678)):
+        for g in (0, 1):
+            msg = mav.set_actuator_control_target_encode(
+                t_us, g, *AUTOPILOT, c[8 * g : 8 * g + 8].tolist()
+            )
+            packed += msg.pack(mav)
+            mav.seq += 1
+    assert b"".join(rig.link.written) == packed
     rig.link.set_connected(False)
     assert not rig.role.send_actuator_targets(controls, 12.4)
-    assert rig.link.dropped == 2
+    assert rig.link.dropped == 1  # the tick's write
 
 
 def test_received_and_sent_frames_are_recorded_with_the_unix_clock() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -133,3 +134,107 @@ def test_old_format_tick_logs_still_read(tmp_path: Path) -> None:
     assert len(old.records) == 20 and old.ignored_bytes == 0
     assert list(old.records["tick"]) == list(range(20))
     assert np.isnan(old.current_records()["esc_rpm"]).all()
+
+
+# ===================================================================== the packed row (issue 15)
+def _random_row(rng: np.random.Generator) -> dict[str, object]:
+    """Values for every field as the daemon gives them: floats, ints, bools, IntEnums' ints,
+    arrays (float64 for float32 fields too), lists, NaN for an absent array."""
+    from daemon.ticklog import TICK_DTYPE
+
+    values: dict[str, object] = {}
+    for name in TICK_DTYPE.names or ():
+        if name == "crc":
+            continue
+        field = TICK_DTYPE[name]
+        width = field.shape[0] if field.shape else 0
+        kind = field.base.kind
+        if not width:
+            if kind == "u":
+                values[name] = int(rng.integers(0, 2 ** (8 * field.base.itemsize)))
+            else:
+                magnitude = 10.0 ** int(rng.integers(-8, 8))
+                values[name] = rng.choice([math.nan, float(rng.normal() * magnitude)])
+            continue
+        pick = int(rng.integers(4))
+        if pick == 0:
+            values[name] = math.nan
+        elif pick == 1:
+            values[name] = rng.normal(size=width) * 100.0
+        elif pick == 2:
+            values[name] = [float(v) for v in rng.normal(size=width)]
+        else:
+            values[name] = rng.normal(size=width).astype(np.float32)
+    return values
+
+
+def test_a_packed_row_is_numpys_assignment_byte_for_byte(tmp_path: Path) -> None:
+    """TickRow (one struct.pack_into) against numpy's field-by-field assignment into a
+    structured scalar, the tick log's readers unchanged."""
+    from daemon.ticklog import TICK_DTYPE, TickRow
+
+    rng = np.random.default_rng(7)
+    rec = Recorder(tmp_path, header={"period_s": 0.01}, ring_size=8)
+    row = TickRow()
+    expected = np.zeros(60, dtype=TICK_DTYPE)
+    for k in range(60):
+        for name, value in _random_row(rng).items():
+            row[name] = value
+            expected[k][name] = value
+        row["tick"] = k
+        expected[k]["tick"] = k
+        rec.commit_row(row)
+        if k % 5 == 4:
+            rec.flush()
+    rec.close()
+    assert rec.tick_path is not None
+    log = read_tick_log(rec.tick_path)
+    assert len(log.records) == 60 and log.gaps == 0
+    got = log.records.view(np.uint8).reshape(60, RECORD_SIZE)[:, :-4]
+    assert np.array_equal(got, expected.view(np.uint8).reshape(60, RECORD_SIZE)[:, :-4])
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+def test_a_packed_row_refuses_unknown_fields_and_wrong_widths(tmp_path: Path) -> None:
+    from daemon.ticklog import TickRow
+
+    rec = Recorder(tmp_path, ring_size=8)
+    row = TickRow()
+    row["u"] = np.zeros(8)
+    with pytest.raises(ValueError, match="u"):
+        rec.commit_row(row)
+    row["u"] = 0.0
+    row["lateness"] = 1.0  # a typo of lateness_s
+    with pytest.raises(ValueError, match="lateness"):
+        rec.commit_row(row)
+    del row["lateness"]
+    # A float beyond float32's range: numpy stores inf, struct refuses; the row is stored.
+    row["compute_s"] = 1e300
+    rec.commit_row(row)
+    rec.close()
+    assert rec.tick_path is not None
+    (record,) = read_tick_log(rec.tick_path).records
+    assert record["compute_s"] == np.inf
+
+
+def test_one_write_of_several_frames_is_one_tlog_item_per_frame(tmp_path: Path) -> None:
+    """The tick's setpoints go out in one write and are recorded as written; the .tlog still
+    holds one item per frame (what mavutil and ihmpc's readers expect)."""
+    rec = Recorder(tmp_path, tick_log=False)
+    mav = mavlink.MAVLink(None, 1, 191)
+    now = time.time()
+    frames = []
+    for g in (0, 1, 0, 1):
+        frames.append(mav.set_actuator_control_target_encode(7, g, 1, 1, [0.5] * 8).pack(mav))
+        mav.seq += 1
+    rec.raw(frames[0] + frames[1], now)
+    rec.raw(frames[2], now + 0.01)
+    rec.raw(frames[3], now + 0.01)
+    rec.close()
+    assert rec.tlog_path is not None
+    mlog = mavutil.mavlink_connection(str(rec.tlog_path))
+    msgs = []
+    while (m := mlog.recv_match()) is not None:
+        msgs.append(m)
+    assert [m.group_mlx for m in msgs] == [0, 1, 0, 1]
+    assert msgs[1]._timestamp == pytest.approx(now, abs=1e-3)

@@ -289,3 +289,38 @@ def test_role_without_a_key_still_refuses_untrusted_sources() -> None:
         rig.feed(Stand_in(ids).setpoint(float(ids[1])))
     assert [p[0] for p in rig.targets] == [33.0, 1.0]
     assert math.isnan(rig.role.rtt_s)
+
+
+def test_a_signed_role_takes_only_signed_states_on_the_raw_odometry_path() -> None:
+    """ODOMETRY is not decoded on the hot path (a RawFrame), but its frame goes through the
+    signing policy all the same: unsigned, forged and replayed states never reach the
+    estimator, and the role's frames (the tick's two setpoints) are signed."""
+    rig = _RoleRig(signing=_signing())
+    autopilot, plain = Stand_in((1, 1), KEY), Stand_in((1, 1))
+
+    def odometry(peer: Stand_in, t_us: int) -> bytes:
+        nan21 = [math.nan] * 21
+        return peer.frame(
+            peer.mav.odometry_encode(
+                t_us, 1, 12, 0.5, 0.2, -1.5, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, nan21, nan21
+            )
+        )
+
+    signed = odometry(autopilot, 1_000_000)
+    rig.feed(signed)
+    rig.feed(odometry(plain, 1_010_000))  # unsigned
+    rig.feed(odometry(Stand_in((1, 1), OTHER_KEY), 1_020_000))  # forged
+    rig.feed(signed)  # replayed
+    est = rig.role.estimator
+    assert est.received == {331: 1} and est.latest is not None
+    assert est.latest.time_boot_us == 1_000_000
+    assert rig.role.signing is not None
+    c = rig.role.signing.counters
+    assert (c.signed, c.unsigned, c.bad_signature, c.replayed) == (1, 1, 1, 1)
+    assert rig.role.send_actuator_targets([0.0] * 16, 1.0)
+    (pair,) = rig.link.written
+    peer = common.MAVLink(None, 255, 190)
+    peer.signing.secret_key = KEY
+    msgs = peer.parse_buffer(pair)
+    assert msgs is not None and [m.group_mlx for m in msgs] == [0, 1]
+    assert all(m._signed for m in msgs)

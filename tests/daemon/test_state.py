@@ -385,3 +385,68 @@ def test_an_estimator_reset_is_a_changed_counter_but_a_reboot_is_not() -> None:
     est.heartbeat_gap()
     assert est.update(_with_counter(2_000_000, 0), 15.0) is not None
     assert est.reboots == 1 and est.resets == 1 and est.take_reset() is None
+
+
+_f32 = st.floats(-50.0, 50.0, width=32) | st.sampled_from([math.nan, math.inf, -math.inf])
+
+
+@given(
+    st.lists(_f32, min_size=9, max_size=9),
+    st.lists(st.floats(-1.25, 1.25, width=32) | st.just(math.nan), min_size=4, max_size=4),
+    st.sampled_from([1, 20, 7]),
+    st.sampled_from([12, 1, 20, 3]),
+    st.lists(st.integers(1_000, 30_000), min_size=1, max_size=4),
+)
+def test_the_hot_path_takes_an_odometry_as_the_message_path_does(
+    pvw: list[float], q: list[float], frame: int, child: int, steps_us: list[int]
+) -> None:
+    """``update_odometry`` (the fields, unpacked from the wire: daemon.codec) against
+    ``update`` (the pymavlink message): the same states, rejections and counters."""
+    from daemon.codec import MavlinkCodec, unpack_odometry
+
+    sender = mavlink.MAVLink(None, 1, 1)
+    raw = MavlinkCodec(system_id=1, component_id=191, raw_ids={331})
+    decoded = MavlinkCodec(system_id=1, component_id=191)
+    fast, slow = StateEstimator("odometry"), StateEstimator("odometry")
+    t_us, t_s = 1_000_000, 100.0
+    for step in steps_us:
+        t_us += step
+        t_s += step * 1e-6
+        msg = sender.odometry_encode(
+            t_us, frame, child, *pvw[:3], q, *pvw[3:9], [math.nan] * 21, [math.nan] * 21, 3
+        )
+        wire = bytes(msg.pack(sender))
+        sender.seq = (sender.seq + 1) % 256
+        (r,) = raw.feed(wire)
+        (m,) = decoded.feed(wire)
+        a = fast.update_odometry(unpack_odometry(r.frame), t_s)
+        b = slow.update(m, t_s)
+        assert a == b
+    assert fast.latest == slow.latest
+    assert fast.rejected_by_reason == slow.rejected_by_reason
+    assert fast.received == slow.received
+
+
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+        lambda q: 0.5 < math.sqrt(sum(v * v for v in q)) < 1.5
+    ),
+    st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3),
+    st.sampled_from([12, 1, 20]),
+)
+def test_the_hot_path_is_the_helpers_to_the_bit(q: list[float], v: list[float], child: int) -> None:
+    """The estimator's ODOMETRY path writes rotate_body_to_ned and euler_from_quaternion out on
+    shared products; its state is theirs exactly."""
+    from daemon.state import euler_from_quaternion, rotate_body_to_ned
+
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not abs(norm - 1.0) <= 0.1:
+        return  # rejected, not a state
+    est = StateEstimator("odometry")
+    state = est.update_odometry((5_000, 1.0, 2.0, 3.0, *q, *v, 0.1, 0.2, 0.3, 1, child, 0), 1.0)
+    assert state is not None
+    unit = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+    assert state.quaternion_wxyz == unit
+    assert state.euler_rad == euler_from_quaternion(*unit)
+    vel = rotate_body_to_ned(unit, (v[0], v[1], v[2])) if child == 12 else tuple(v)
+    assert state.velocity_ned_m_s == vel

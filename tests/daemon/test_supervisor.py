@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from daemon.config import SupervisorConfig
 from daemon.supervisor import EventLimiter, Mode, Plausibility, Supervisor
@@ -411,3 +413,27 @@ def test_an_inhibited_daemon_does_not_fly_and_stops_flying_at_once() -> None:
     assert s.update(0.62, link_up=True, state_age_s=0.001, inhibited=why) is None
     t = s.update(0.63, link_up=False, state_age_s=None, inhibited=why)  # link loss still counts
     assert t is not None and t.new is Mode.WAIT_LINK
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.lists(
+        st.sampled_from([0.0, math.nan, math.inf])
+        | st.floats(-25.0, 25.0)
+        | st.sampled_from([19.99999, 20.0, 20.00001, 5.0, 4.99999, 0.5, 0.49999]),
+        min_size=12,
+        max_size=12,
+    ),
+)
+def test_the_fast_plausible_verdict_is_the_exact_one(x: list[float]) -> None:
+    """The check's common case (well inside every limit, without hypot) gives the verdict the
+    exact tests give, near the limits too."""
+    box = Plausibility(max_position_error_m=20.0, max_speed_m_s=5.0, max_tilt_rad=0.5,
+                       max_rate_rad_s=5.0)  # fmt: skip
+    exact = Plausibility.__new__(Plausibility)
+    for name in ("max_position_error_m", "max_speed_m_s", "max_tilt_rad", "max_rate_rad_s"):
+        setattr(exact, name, getattr(box, name))
+    # No common case: its sums of squares can never be below -1.
+    exact._inside_position = exact._inside_speed = exact._inside_rate = -1.0
+    assert box.check(x) == exact.check(x)
+    assert box.check(np.array(x)) == box.check(x)
