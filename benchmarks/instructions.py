@@ -138,6 +138,12 @@ void ihmpc_end(long segment) {
     snprintf(label, sizeof label, "seg %ld", segment);
     CALLGRIND_DUMP_STATS_AT(label);
 }
+
+void ihmpc_split(long segment) {
+    char label[32];
+    snprintf(label, sizeof label, "seg %ld", segment);
+    CALLGRIND_DUMP_STATS_AT(label);
+}
 """
 
 
@@ -200,10 +206,13 @@ class Marker:
         lib.ihmpc_begin.argtypes = []
         lib.ihmpc_end.restype = None
         lib.ihmpc_end.argtypes = [ctypes.c_long]
+        lib.ihmpc_split.restype = None
+        lib.ihmpc_split.argtypes = [ctypes.c_long]
         self.on_valgrind = bool(lib.ihmpc_on_valgrind())
         self._instrument = lib.ihmpc_instrument
         self._begin = lib.ihmpc_begin
         self._end = lib.ihmpc_end
+        self._split = lib.ihmpc_split
         self.segments: list[dict[str, Any]] = []
 
     def instrument(self, on: bool) -> None:
@@ -224,6 +233,24 @@ class Marker:
             return fn(*args, **kwargs)
         finally:
             end(segment)
+
+    def open(self, entry: dict[str, Any]) -> None:
+        """Begin a segment described by ``entry``, to be cut by :meth:`split` and ended by
+        :meth:`close` (:meth:`run` in pieces, for a segment that calls back into its caller)."""
+        entry["id"] = len(self.segments)
+        self.segments.append(entry)
+        self._begin()
+
+    def split(self, entry: dict[str, Any]) -> None:
+        """End the open segment here and begin ``entry``'s: one dump, collection left on, so
+        the two segments partition the work (the dump's own instructions are valgrind's)."""
+        entry["id"] = segment = len(self.segments)
+        self.segments.append(entry)
+        self._split(segment - 1)
+
+    def close(self) -> None:
+        """End the open segment (the last one begun)."""
+        self._end(len(self.segments) - 1)
 
     def harness(
         self, label: str, kind: str = "harness", count: int = HARNESS_SEGMENTS, between: int = 0
@@ -435,7 +462,9 @@ class Run:
         return self.instructions[list(indices)].astype(np.float64) - self.harness.median
 
 
-def _run_child(job: dict[str, Any], *, progress: bool = False) -> Run:
+def _run_child(job: dict[str, Any], *, progress: bool = False, script: Path | None = None) -> Run:
+    """Run ``script --child JOB`` (default: this file) under callgrind and read its dumps."""
+    script = Path(__file__) if script is None else script
     valgrind = shutil.which("valgrind")
     if valgrind is None:
         raise MeasurementError("valgrind not found on PATH (Debian: apt-get install valgrind)")
@@ -464,7 +493,7 @@ def _run_child(job: dict[str, Any], *, progress: bool = False) -> Run:
             f"--log-file={log}",
             f"--callgrind-out-file={dumps / 'callgrind.out'}",
             sys.executable,
-            str(Path(__file__).resolve()),
+            str(script.resolve()),
             "--child",
             str(job_file),
         )
@@ -511,7 +540,7 @@ def _run_child(job: dict[str, Any], *, progress: bool = False) -> Run:
             f"dumps and segments differ: missing {missing[:5]}, extra {extra[:5]}"
         )
     raw = np.array([reader.counts[s["id"]] for s in segments], dtype=np.int64)
-    shown_command = (valgrind, *options, sys.executable, str(Path(__file__)), "--child", "JOB")
+    shown_command = (valgrind, *options, sys.executable, str(script), "--child", "JOB")
     return Run(segments, raw, wall, shown_command, version)
 
 
