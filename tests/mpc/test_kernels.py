@@ -258,3 +258,28 @@ def test_closed_loop_inputs_agree() -> None:
         worst = max(worst, float(np.abs(ua - ub).max()))
         x = x + 0.01 * (A @ x + B @ (ua - a.trim_input))
     assert worst <= 1e-9
+
+
+GOLDEN = ROOT / "tests" / "data" / "golden"
+
+
+@pytest.mark.parametrize("scenario", ["hover", "setpoint_shift"])
+def test_golden_logs_replay_to_1e_9_with_either_kernel(scenario: str) -> None:
+    """The recorded flights' inputs (from before the compiled kernels) come back to 1e-9 N,
+    compiled in this process and in numpy in another (IHMPC_KERNELS=python)."""
+    from ihmpc.replay import replay
+
+    report = replay(GOLDEN / scenario, tolerance=1e-9)
+    assert report.ok and report.compared > 500, report
+    code = (
+        "import sys; from pathlib import Path; from ihmpc.replay import replay; "
+        f"r = replay(Path({str(GOLDEN / scenario)!r}), tolerance=1e-9); "
+        "print(r.compared, r.max_deviation_n); sys.exit(0 if r.ok else 1)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "IHMPC_KERNELS": "python"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    compared, deviation = done.stdout.split()
+    assert int(compared) == report.compared and float(deviation) <= 1e-9
