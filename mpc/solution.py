@@ -116,8 +116,8 @@ class Solution:
         fraction: float,
     ) -> Solution:
         """Algorithm 1's result without the frozen ``__init__`` (one ``object.__setattr__`` a
-        field, ~8 k instructions a tick): every field set at once, the controller's at their
-        defaults."""
+        field: 30 k instructions under callgrind against 13 k): every field set at once, the
+        controller's at their defaults."""
         self = object.__new__(cls)
         self.__dict__.update(
             status=status,
