@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from configs.vehicle import load_model
@@ -80,14 +80,30 @@ def _bounds(f: np.ndarray, lo_frac: float, hi_frac: float, wiggle: float) -> tup
 
 
 def _tie(basis: LaguerreBasis, row: np.ndarray, lower: float, upper: float) -> bool:
-    """The curve's exact extremum is its bound to rounding: a verdict either way is right."""
+    """A decision at rounding level, where a verdict either way is right: the curve's exact
+    extremum is its bound, or the monotone test's tail starts at the last stationary point (past
+    T), where P' − λP is 0 but for rounding, so the sign test on its Taylor coefficients falls
+    either way (hypothesis found one: s = 3, c = (−7, 0, 0.1127))."""
     _, f_max, _, f_min = exact_extrema(basis, row[None, :])
     scale = max(1.0, float(np.abs(row).max()))
-    return bool(abs(f_max[0] - upper) <= 1e-11 * scale or abs(f_min[0] - lower) <= 1e-11 * scale)
+    if abs(f_max[0] - upper) <= 1e-11 * scale or abs(f_min[0] - lower) <= 1e-11 * scale:
+        return True
+    t, _ = _candidates(basis, row[None, :])
+    kernel = PAIRS[basis.size][1]
+    end = max(float(t.max()), kernel.horizon_s)
+    if end <= kernel.horizon_s:
+        return False
+    taylor = (row @ kernel._poly) @ (kernel._binom * end**kernel._lag)
+    q = -basis.decay * taylor
+    q[:-1] += taylor[1:] * np.arange(1, basis.size)
+    return bool(abs(q[0]) <= 1e-10 * max(float(np.abs(q).max()), 1e-300))
 
 
 @compiled
 @settings(max_examples=1500, deadline=None)
+@example(3, [-7.0, 0.0, 0.1126746524915685, 0.0, 0.0, 0.0, 0.0], 1.5, 1.5, 0.9375)
+@example(3, [1.5, 2.25, 1e-10, 0.0, 0.0, 0.0, 0.0], 0.0, 0.0, 1.0)
+@example(3, [1.0, 1.5, 1e-12, 0.0, 0.0, 0.0, 0.0], 0.0, 0.0, 1.0)
 @given(
     st.sampled_from([b.size for b in BASES]),
     st.lists(st.floats(-10.0, 10.0, allow_nan=False), min_size=7, max_size=7),
@@ -107,14 +123,26 @@ def test_certificate_pieces_agree(
     if not tie:
         assert native.hull_check(rows, lo, hi)[0] == python.hull_check_py(rows, lo, hi)[0]
     # Stationary points: the same instants (any order) and values, as closely as their
-    # conditioning allows — hypothesis's curves include near-double roots (a leading
-    # coefficient of 1e-12), known to ~√eps by either method; test_candidates_agree_to_1e_12
-    # holds well-separated ones to 1e-12.
+    # conditioning allows (near-double roots are known to ~√eps by either method);
+    # test_candidates_agree_to_1e_12 holds well-separated ones to 1e-12.
     t_c, f_c = native.candidates(rows)
     t_p, f_p = _candidates(basis, rows)
     scale = max(1.0, float(np.abs(f_p).max()))
-    np.testing.assert_allclose(np.sort(f_c), np.sort(f_p), rtol=0, atol=1e-10 * scale)
-    np.testing.assert_allclose(np.sort(t_c), np.sort(t_p), rtol=1e-6, atol=1e-9)
+    # Where P' − λP is nearly of lower degree (leading coefficient below 1e-6 of the largest),
+    # a root runs off to ~1/lead (clipped, or past 700/λ: no candidate) and LAPACK's eigenvalues
+    # of the badly scaled companion lose the other roots' digits (hypothesis: c = (1.5, 2.25,
+    # 1e-10) gives 0.9166679 for the root 0.9166667): there the compiled candidates must be
+    # points of the curve at least as extreme as numpy's; elsewhere both agree.
+    mono = row @ basis.monomial_coefficients
+    q = -basis.decay * mono
+    q[:-1] += mono[1:] * np.arange(1, size)
+    if abs(q[-1]) >= 1e-6 * float(np.abs(q).max()):
+        np.testing.assert_allclose(np.sort(f_c), np.sort(f_p), rtol=0, atol=1e-10 * scale)
+        np.testing.assert_allclose(np.sort(t_c), np.sort(t_p), rtol=1e-6, atol=1e-9)
+    else:
+        on_curve = np.einsum("i,ik->k", row, basis(t_c[0]))
+        np.testing.assert_allclose(f_c[0], on_curve, rtol=0, atol=1e-12 * scale)
+        assert f_c.max() >= f_p.max() - 1e-12 * scale and f_c.min() <= f_p.min() + 1e-12 * scale
     if tie:
         return
     mono_c = native.monotone_check(rows, t_p, f_p, lo, hi)[0]
