@@ -320,49 +320,64 @@ class Problem:
         base: FloatArray,
         gov: _Governor | None = None,
         reserve: bool = False,
+        start: int | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
         """QP rows for instants ``times``: ``lower' − o ≤ G ξ ≤ upper' − o``, and whether ξ = 0
         satisfies them all.
 
         With a governor the unknowns are ``(ξ, κ̂)``: one more column (the rows' change per
-        unit κ̂) and one last row, the box ``0 ≤ κ ≤ 1``.
+        unit κ̂) and one last row, the box ``0 ≤ κ ≤ 1``. ``start``: write them into the
+        problem's row buffers after its first ``start`` rows, which stay (Algorithm 1's later
+        iterations only add instants), and return the views of every row; None: new arrays.
         """
         n_c, n_free = self.n_constraints, self.n_free
         rows = times.size * n_c
+        box = 0 if gov is None else 1
         if gov is None:
             lo, hi = (
                 (self._gov_lower, self._gov_upper) if reserve else (self._qp_lower, self._qp_upper)
             )
         else:
             lo, hi = self._gov_lower, self._gov_upper
+        if start is None:
+            first = 0
+            G, qlo, qhi = (
+                np.empty((rows + box, n_free + box)),
+                np.empty(rows + box),
+                np.empty(rows + box),
+            )
+        else:
+            first = start
+            G, qlo, qhi = self._row_buffers(start + rows + box, gov is not None, start)
+        end = first + rows + box
         solver = self._solver
         if solver is not None:
             if gov is None:
-                G, qlo, qhi = np.empty((rows, n_free)), np.empty(rows), np.empty(rows)
-                feasible = solver.rows(times, base, lo, hi, G, qlo, qhi)
+                feasible = solver.rows(times, base, lo, hi, G, qlo, qhi, first)
             else:
-                G = np.empty((rows + 1, n_free + 1))
-                qlo, qhi = np.empty(rows + 1), np.empty(rows + 1)
                 feasible = solver.rows_governed(
-                    times, base, gov.per_unit, lo, hi, gov.box_lower, gov.box_upper, G, qlo, qhi
-                )
-            return G, qlo, qhi, feasible
+                    times, base, gov.per_unit, lo, hi, gov.box_lower, gov.box_upper, G, qlo, qhi,
+                    first,
+                )  # fmt: skip
+            if start is None:  # the arrays are the rows
+                return G, qlo, qhi, bool(feasible)
+            return G[:end], qlo[:end], qhi[:end], bool(feasible)
         # τ(t) from its monomial form: 4 array operations instead of the recurrence's dozen; the
         # rounding of large powers only matters where e^{-λt} has made τ negligible.
         tau = (self._tau_mono @ (times**self._powers)) * np.exp(-self.basis.decay * times)
-        G = (tau.T @ self._KN_by_tau).reshape(rows, n_free)
+        G[first : first + rows, :n_free] = (tau.T @ self._KN_by_tau).reshape(rows, n_free)
         offset = (base @ tau).T  # (N, n_c), instant-major like G
-        if gov is None:
-            qlo, qhi = (lo - offset).reshape(-1), (hi - offset).reshape(-1)
-        else:
-            G_aug = np.zeros((rows + 1, n_free + 1))
-            G_aug[:rows, :n_free] = G
-            G_aug[:rows, n_free] = (gov.per_unit @ tau).T.reshape(-1)
-            G_aug[rows, n_free] = 1.0
-            G = G_aug
-            qlo = np.append((lo - offset).reshape(-1), gov.box_lower)
-            qhi = np.append((hi - offset).reshape(-1), gov.box_upper)
-        return G, qlo, qhi, bool(np.all(qlo <= 0.0) and np.all(qhi >= 0.0))
+        qlo[first : first + rows] = (lo - offset).reshape(-1)
+        qhi[first : first + rows] = (hi - offset).reshape(-1)
+        if gov is not None:
+            G[first : first + rows, n_free] = (gov.per_unit @ tau).T.reshape(-1)
+            G[end - 1, :n_free] = 0.0
+            G[end - 1, n_free] = 1.0
+            qlo[end - 1], qhi[end - 1] = gov.box_lower, gov.box_upper
+        feasible = np.all(qlo[first:end] <= 0.0) and np.all(qhi[first:end] >= 0.0)
+        if start is None:
+            return G, qlo, qhi, bool(feasible)
+        return G[:end], qlo[:end], qhi[:end], bool(feasible)
 
     def _row_buffers(
         self, rows: int, governed: bool, keep: int
@@ -579,58 +594,21 @@ class Problem:
         iterations = 0
         coeffs = base
         x_now = x_eff
-        rows: tuple[FloatArray, FloatArray, FloatArray] | None = None
-        appended: FloatArray | None = None  # instants added since ``rows`` was built
+        n_rows = 0  # the QP's rows so far (its instants' rows, then the box row, governing)
+        appended: FloatArray | None = None  # instants added since the rows were built
         box = 0 if gov is None else 1
         while True:
             iterations += 1
-            if solver is not None:
-                # Rows in the problem's buffers: the first iteration's from row 0, a later
-                # one's new instants after the earlier rows (the box row, governing, last).
-                if appended is None or rows is None:
-                    new_times, start = times, 0
-                else:
-                    new_times, start = appended, rows[0].shape[0] - box
-                n_rows = start + new_times.size * n_c + box
-                G_buf, lo_buf, hi_buf = self._row_buffers(n_rows, gov is not None, start)
-                if gov is None:
-                    lo_q, hi_q = (
-                        (self._gov_lower, self._gov_upper)
-                        if reserve
-                        else (self._qp_lower, self._qp_upper)
-                    )
-                    feasible = solver.rows(
-                        new_times, base, lo_q, hi_q, G_buf, lo_buf, hi_buf, start
-                    )
-                else:
-                    feasible = solver.rows_governed(
-                        new_times,
-                        base,
-                        gov.per_unit,
-                        self._gov_lower,
-                        self._gov_upper,
-                        gov.box_lower,
-                        gov.box_upper,
-                        G_buf,
-                        lo_buf,
-                        hi_buf,
-                        start,
-                    )
-                G, qlo, qhi = G_buf[:n_rows], lo_buf[:n_rows], hi_buf[:n_rows]
-                origin_feasible = start == 0 and bool(feasible)
-            elif rows is None or appended is None:
-                G, qlo, qhi, origin_feasible = self._sampled_rows(times, base, gov, reserve)
+            # The first iteration's rows, or a later one's: the earlier instants' rows are
+            # unchanged (same base, same bounds), so only the new instants' are built after
+            # them (the governor's box row, last, is written again).
+            if appended is None:
+                G, qlo, qhi, feasible = self._sampled_rows(times, base, gov, reserve, 0)
+                origin_feasible = feasible
             else:
-                # The earlier instants' rows are unchanged (same base, same bounds): only the
-                # new instants' are built; the governor's box row stays last.
-                cut = 0 if gov is None else 1
-                keep = rows[0].shape[0] - cut
-                G_new, lo_new, hi_new, _ = self._sampled_rows(appended, base, gov, reserve)
-                G = np.concatenate([rows[0][:keep], G_new])
-                qlo = np.concatenate([rows[1][:keep], lo_new])
-                qhi = np.concatenate([rows[2][:keep], hi_new])
+                G, qlo, qhi, _ = self._sampled_rows(appended, base, gov, reserve, n_rows - box)
                 origin_feasible = False  # only read on the first iteration
-            rows, appended = (G, qlo, qhi), None
+            n_rows, appended = G.shape[0], None
             if iterations == 1 and origin_feasible:
                 # The unconstrained minimiser is feasible: it solves (9) exactly.
                 xi = np.zeros(self.n_free)

@@ -110,7 +110,6 @@ class DaqpBackend:
 
     def __init__(self, n_vars: int, *, tolerance: float = 1e-6, native: bool | None = None) -> None:
         self._daqp = _import("daqp", "daqp")
-        self._n_vars = n_vars
         self._tolerance = float(tolerance)
         self._native = _native.select(native)
 
