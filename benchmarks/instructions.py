@@ -685,29 +685,60 @@ def _report(
                 + "".join(f"{_count(f[k]):>12}" for k in ("mean", "p50", "p99", "max"))
             )
         lines.append(f"{'':<16}statuses {result.statuses}")
-    lines += [
+    return lines + run_footer(run, command)
+
+
+def run_footer(run: Run, command: str) -> list[str]:
+    """The report's last lines: the command, callgrind's, the wall time."""
+    return [
         f"command: {command}",
         f"callgrind: {shlex.join(run.command)}",
         f"wall time: {run.wall_s:.0f} s under callgrind ({run.valgrind_version})",
     ]
-    return lines
+
+
+def run_metadata(run: Run, command: str) -> dict[str, Any]:
+    """The ``--json`` fields every callgrind run has."""
+    return {
+        "command": command,
+        "callgrind_command": list(run.command),
+        "valgrind": run.valgrind_version,
+        "wall_s": run.wall_s,
+    }
+
+
+def command_line(
+    doc: str | None,
+    argv: Sequence[str] | None,
+    *,
+    config_help: str,
+    ticks_default: int,
+    ticks_help: str,
+) -> tuple[argparse.Namespace, list[str], str]:
+    """The scripts' shared options parsed: ``(args, scenarios, the command as run)``."""
+    parser = argparse.ArgumentParser(description=(doc or "").splitlines()[0])
+    parser.add_argument("--config", type=Path, default=None, help=config_help)
+    parser.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated")
+    parser.add_argument("--ticks", type=int, default=ticks_default, help=ticks_help)
+    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
+    parser.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    command = shlex.join(getattr(sys, "orig_argv", sys.argv) if argv is None else list(argv))
+    return args, scenarios, command
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("--config", type=Path, default=None, help="vehicle TOML (bench's)")
-    parser.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated")
-    parser.add_argument(
-        "--ticks", type=int, default=DEFAULT_TICKS, help="first N ticks a scenario; 0: all"
+    args, scenarios, command = command_line(
+        __doc__,
+        argv,
+        config_help="vehicle TOML (bench's)",
+        ticks_default=DEFAULT_TICKS,
+        ticks_help="first N ticks a scenario; 0: all",
     )
-    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
-    parser.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
     if args.child is not None:
         return _child(args.child)
-    scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    command = shlex.join(getattr(sys, "orig_argv", sys.argv) if argv is None else list(argv))
     try:
         _check_arguments(scenarios, args.ticks)
         path = _config_path(args.config)
@@ -735,10 +766,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "backend": cfg.backend,
             "max_iterations": cfg.max_iterations,
             "ticks_limit": args.ticks,
-            "command": command,
-            "callgrind_command": list(run.command),
-            "valgrind": run.valgrind_version,
-            "wall_s": run.wall_s,
+            **run_metadata(run, command),
             "harness": {
                 "median": h.median,
                 "min": h.minimum,

@@ -39,11 +39,9 @@ one BLAS thread, the controller's time budget off), and:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import gc
 import json
-import shlex
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -323,27 +321,20 @@ def _report(run: Run, results: dict[str, DaemonTicks], header: str, command: str
         h = ", ".join(f"{p} {v:,.0f}" for p, v in result.harness.items())
         lines.append(f"{'':<16}modes {modes}; frames/tick {result.frames.mean():.2f}")
         lines.append(f"{'':<16}harness subtracted per part: {h}")
-    lines += [
-        f"command: {command}",
-        f"callgrind: {shlex.join(run.command)}",
-        f"wall time: {run.wall_s:.0f} s under callgrind ({run.valgrind_version})",
-    ]
-    return lines
+    return lines + instructions.run_footer(run, command)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("--config", type=Path, default=None, help="vehicle and daemon TOML")
-    parser.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated")
-    parser.add_argument("--ticks", type=int, default=0, help="first N scenario ticks; 0: all")
-    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
-    parser.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    args, scenarios, command = instructions.command_line(
+        __doc__,
+        argv,
+        config_help="vehicle and daemon TOML",
+        ticks_default=0,
+        ticks_help="first N scenario ticks; 0: all",
+    )
     if args.child is not None:
         return _child(args.child)
-    scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    command = shlex.join(getattr(sys, "orig_argv", sys.argv) if argv is None else list(argv))
     try:
         run, results = measure_daemon(args.config, scenarios, args.ticks, progress=True)
     except (MeasurementError, ValueError) as exc:  # ConfigError is a ValueError
@@ -356,10 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = {
             "config": str(path),
             "ticks_limit": args.ticks,
-            "command": command,
-            "callgrind_command": list(run.command),
-            "valgrind": run.valgrind_version,
-            "wall_s": run.wall_s,
+            **instructions.run_metadata(run, command),
             "scenarios": {
                 name: {
                     "figures": {w: r.figures(w) for w in FIGURES},
