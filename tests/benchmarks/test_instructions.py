@@ -8,45 +8,15 @@ without them); ~15 s of callgrind runs, hence ``slow``.
 
 from __future__ import annotations
 
-import importlib.util
-import shutil
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from _scripts import load
 
-ROOT = Path(__file__).resolve().parents[2]
-
-_spec = importlib.util.spec_from_file_location(
-    "ihmpc_instructions", ROOT / "benchmarks" / "instructions.py"
-)
-assert _spec is not None and _spec.loader is not None
-instructions = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = instructions  # dataclasses look their module up by name
-_spec.loader.exec_module(instructions)
-
-needs_valgrind = pytest.mark.skipif(
-    shutil.which("valgrind") is None, reason="valgrind is not installed"
-)
-needs_compiler = pytest.mark.skipif(
-    shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler"
-)
-
-
-@pytest.fixture(scope="module")
-def marker_available(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Skip when the markers cannot be built (no ``<valgrind/callgrind.h>``)."""
-    try:
-        instructions.build_marker(tmp_path_factory.mktemp("marker"))
-    except instructions.MeasurementError as exc:
-        pytest.skip(str(exc))
+instructions = load("instructions")
 
 
 @pytest.mark.slow
-@needs_valgrind
-@needs_compiler
-@pytest.mark.usefixtures("marker_available")
+@pytest.mark.usefixtures("callgrind")
 def test_segments_scale_with_the_work_and_an_empty_one_is_zero() -> None:
     run = instructions.measure_loops([1000, 2000], repeats=3, empty=20, between=5000)
     harness = run.harness
@@ -68,9 +38,7 @@ def test_segments_scale_with_the_work_and_an_empty_one_is_zero() -> None:
 
 
 @pytest.mark.slow
-@needs_valgrind
-@needs_compiler
-@pytest.mark.usefixtures("marker_available")
+@pytest.mark.usefixtures("callgrind")
 def test_hover_ticks_come_back_one_count_each() -> None:
     run, results = instructions.measure_scenarios(None, ["hover"], ticks=4)
     assert list(results) == ["hover"]

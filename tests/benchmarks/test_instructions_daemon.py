@@ -11,37 +11,15 @@ flight (~3 s) is recorded for the module; the callgrind run (~5 s here) needs va
 
 from __future__ import annotations
 
-import importlib.util
-import shutil
-import sys
 from collections.abc import Iterator
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
+from _scripts import ROOT, load
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-daemon_ticks = _load("daemon_ticks")
-instructions_daemon = _load("instructions_daemon")
-
-needs_valgrind = pytest.mark.skipif(
-    shutil.which("valgrind") is None, reason="valgrind is not installed"
-)
-needs_compiler = pytest.mark.skipif(
-    shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler"
-)
+daemon_ticks = load("daemon_ticks")
+instructions_daemon = load("instructions_daemon")
 TICKS = 6
 
 
@@ -107,20 +85,8 @@ def test_the_rig_flies_the_ticks_through_the_daemon(recording: Path, tmp_path: P
     assert list(log.records["tick"]) == list(range(len(ticks)))
 
 
-@pytest.fixture(scope="module")
-def marker_available(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Skip when the markers cannot be built (no ``<valgrind/callgrind.h>``)."""
-    instructions = sys.modules["instructions"]
-    try:
-        instructions.build_marker(tmp_path_factory.mktemp("marker"))
-    except instructions.MeasurementError as exc:
-        pytest.skip(str(exc))
-
-
 @pytest.mark.slow
-@needs_valgrind
-@needs_compiler
-@pytest.mark.usefixtures("marker_available")
+@pytest.mark.usefixtures("callgrind")
 def test_daemon_ticks_come_back_as_their_parts_in_order(recording: Path) -> None:
     run, results = instructions_daemon.measure_daemon(
         None, ["hover"], ticks=TICKS, recordings={"hover": recording}
