@@ -40,24 +40,19 @@ def test_the_extension_is_built_where_a_compiler_is() -> None:
         assert kernels.compiled is not None, kernels.description
 
 
+def _python(code: str, kernels_choice: str) -> subprocess.CompletedProcess[str]:
+    """``python -c code`` on this checkout with ``IHMPC_KERNELS=kernels_choice``."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "IHMPC_KERNELS": kernels_choice}
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+
+
 def test_the_environment_selects_the_kernels() -> None:
     code = "import mpc._native as k; print(k.description)"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        env={**env, "IHMPC_KERNELS": "python"},
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    assert out.startswith("pure Python (IHMPC_KERNELS=python)")
-    bad = subprocess.run(
-        [sys.executable, "-c", code],
-        env={**env, "IHMPC_KERNELS": "fast"},
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    chosen = _python(code, "python")
+    assert chosen.returncode == 0 and chosen.stdout.startswith("pure Python (IHMPC_KERNELS=python)")
+    bad = _python(code, "fast")
     assert bad.returncode != 0 and "IHMPC_KERNELS='fast': expected auto, native or python" in (
         bad.stderr
     )
@@ -304,10 +299,7 @@ def test_golden_logs_replay_to_1e_9_with_either_kernel(scenario: str) -> None:
         f"r = replay(Path({str(GOLDEN / scenario)!r}), tolerance=1e-9); "
         "print(r.compared, r.max_deviation_n); sys.exit(0 if r.ok else 1)"
     )
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "IHMPC_KERNELS": "python"}
-    done = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
-    )
+    done = _python(code, "python")
     assert done.returncode == 0, done.stdout + done.stderr
     compared, deviation = done.stdout.split()
     assert int(compared) == report.compared and float(deviation) <= 1e-9
