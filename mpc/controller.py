@@ -570,7 +570,7 @@ class Controller:
                 self._seed_signs = np.zeros(
                     (solution.sample_times.size, self.problem.n_constraints), dtype=np.int8
                 )
-                u = self.trim_input + solution.input_coefficients @ self.problem.basis.initial_value
+                u = self._first_input(solution.coefficients)
                 if np.isfinite(u).all():
                     return u, dataclasses.replace(
                         solution, requested_reference=req, effective_reference=eff
@@ -632,6 +632,6 @@ class Controller:
             active_signs=last.active_signs[keep],
         )
         self._accept_instants(self._last)
-        u = self.trim_input + fallback.input_coefficients @ self.problem.basis.initial_value
+        u = self._first_input(fallback.coefficients)
         logger.debug("tick %d: %s, applying the shifted prediction", self.ticks, reason.value)
         return u, fallback
