@@ -43,6 +43,11 @@ tick log's clock, "kind": "transition" | "estimator_reset" | "setpoint" | "setpo
 ...}``; a transition has ``old``, ``new`` and ``reason``, the others ``text``."""
 
 
+#: ESCs the tick log has room for (``esc_*`` fields): as many as a multirotor may have
+#: (``mpc.models.multirotor.MAX_ROTORS``, checked in the tests).
+ESC_SLOTS = 8
+
+
 #: One tick. Times are monotonic seconds; NaN where a value does not exist that tick.
 class TickStatus(enum.IntEnum):
     """The tick log's ``status`` code: the controller's solution status, or what the tick did
@@ -99,12 +104,16 @@ TICK_DTYPE = np.dtype(
         ("x", "<f8", (12,)),  # deviation fed to the controller, yaw-fixed frame
         ("reference", "<f8", (12,)),  # requested reference, absolute, same layout as state
         ("effective_reference", "<f8", (12,)),  # the governor's reference of the plan applied
-        ("u", "<f8", (9,)),  # thrust vectors T1, T2, T3 (body), N, after the clamp
+        # After the clamp, N: the Flying Platform's thrust vectors T1, T2, T3 (body); a
+        # multirotor's rotor thrusts, motors 1…N first (PX4's order), the rest NaN.
+        ("u", "<f8", (9,)),
         ("actuators", "<f4", (16,)),  # SET_ACTUATOR_CONTROL_TARGET groups 0 and 1, −1..1
         # DroneCAN status (output = can; NaN with MAVLink output or before the first status).
-        ("esc_rpm", "<f4", (3,)),  # esc.Status rpm of fans 1–3, rev/min
-        ("esc_current_a", "<f4", (3,)),  # esc.Status current of fans 1–3, A
-        ("esc_age_s", "<f4", (3,)),  # age of each fan's last esc.Status, s
+        # Motors 1–8 ([can] esc_indices order; 8: PX4's pass-through motors, the most a
+        # multirotor has here); NaN where no motor is. Logs before 8 had 3 (the fans).
+        ("esc_rpm", "<f4", (ESC_SLOTS,)),  # esc.Status rpm, rev/min
+        ("esc_current_a", "<f4", (ESC_SLOTS,)),  # esc.Status current, A
+        ("esc_age_s", "<f4", (ESC_SLOTS,)),  # age of each motor's last esc.Status, s
         ("servo_position_rad", "<f4", (6,)),  # actuator.Status position, group-1 order, rad
         ("servo_age_s", "<f4"),  # age of the stalest flap's last actuator.Status, s
         ("crc", "<u4"),  # CRC-32 of the bytes before it
@@ -294,7 +303,13 @@ def _upgrade(records: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], tuple[str, ..
         if out.dtype[n].base.kind == "f":
             out[n] = np.nan
     for n in names:
-        out[n] = records[n]
+        old, new = records.dtype[n].shape, TICK_DTYPE[n].shape
+        if old != new and len(old) == len(new) == 1 and old[0] < new[0]:
+            # A field grown since (esc_*: 3 → 8): the file's elements first, NaN after.
+            out[n][:, old[0] :] = np.nan
+            out[n][:, : old[0]] = records[n]
+        else:
+            out[n] = records[n]
     return out, missing
 
 

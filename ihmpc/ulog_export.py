@@ -175,6 +175,24 @@ TOPICS: tuple[Topic, ...] = (
 )
 #: Fields of a newer tick log that :data:`TICK_DTYPE` does not know go here, as they are.
 EXTRA_TOPIC = "ihmpc_extra"
+_INPUT = 2  # ihmpc_input's place in TOPICS
+
+
+def topics_for(motors: int | None) -> tuple[Topic, ...]:
+    """:data:`TOPICS` for the vehicle that flew: the Flying Platform's (``motors`` None), or
+    a multirotor's, whose ``u`` holds ``motors`` rotor thrusts (``u_motor_thrust_n``, PX4's
+    motor order) and NaN after them (``u_unused``, kept so that every byte goes back)."""
+    if motors is None:
+        return TOPICS
+    width = TICK_DTYPE["u"].shape[0]
+    if not 0 < motors <= width:
+        raise ValueError(f"{motors} motors: the tick log's u has room for 1 to {width}")
+    fields = [TopicField("u_motor_thrust_n", "u", "N", 0, motors)]
+    if motors < width:
+        fields.append(TopicField("u_unused", "u", "N", motors, width - motors))
+    actuators = [f for f in TOPICS[_INPUT].fields if f.source == "actuators"]
+    inputs = Topic(TOPICS[_INPUT].name, (*fields, *actuators))
+    return (*TOPICS[:_INPUT], inputs, *TOPICS[_INPUT + 1 :])
 
 
 def topic_dtype(topic: Topic, source: np.dtype[Any] = TICK_DTYPE) -> np.dtype[Any]:
@@ -202,7 +220,9 @@ def records_from_columns(columns: Mapping[str, Mapping[str, npt.NDArray[Any]]]) 
     """
     n = len(columns[TOPICS[0].name]["timestamp"])
     out = np.zeros(n, dtype=TICK_DTYPE)
-    for topic in TOPICS:
+    inputs = columns[TOPICS[_INPUT].name]
+    motors = sum(1 for name in inputs if name.startswith("u_motor_thrust_n["))
+    for topic in topics_for(motors or None):
         cols = columns[topic.name]
         if len(cols["timestamp"]) != n:
             raise ValueError(f"{topic.name}: {len(cols['timestamp'])} messages, not {n}")
@@ -468,7 +488,9 @@ def build_ulog(
     ts_us, held = ulog_timestamps(recs["t_s"])
     sidecar = "" if events is None else events.source
     events, derived = _transitions(events, derived_transitions(recs, _mode_names(header), ts_us))
-    topics, dtypes = _topics(extra)
+    table, problem = _parse_config(config_text, config_source)
+    motors = _motors(table)
+    topics, dtypes = _topics(extra, motors)
 
     w = ULogWriter()
     starts = [int(ts_us[0])] if n else []
@@ -477,9 +499,12 @@ def build_ulog(
     for topic, dt in zip(topics, dtypes, strict=True):
         out += w.format(topic.name, dt)
     infos = _info_items(header, log, source, events, sidecar, derived, config_source, version)
+    infos.append(
+        ("export.vehicle", "flying_platform" if motors is None else f"multirotor, {motors} motors")
+    )
     infos += [(f"unit.{t.name}.timestamp", "us") for t in topics]
     infos += [(f"unit.{t.name}.{f.name}", f.unit) for t in topics for f in t.fields if f.unit]
-    config = _config_messages(w, config_text, config_source, infos)
+    config = _config_messages(w, config_text, table, problem, infos)
     out += config.data
 
     ids = []
@@ -552,9 +577,25 @@ def _transitions(events: EventLog | None, column: EventLog) -> tuple[EventLog, b
     return events, False
 
 
-def _topics(extra: Any) -> tuple[list[Topic], list[np.dtype[Any]]]:
-    """:data:`TOPICS` and their layouts, plus :data:`EXTRA_TOPIC` for a newer log's fields."""
-    topics, dtypes = list(TOPICS), [topic_dtype(t) for t in TOPICS]
+def _motors(table: Mapping[str, Any] | None) -> int | None:
+    """The rotor count of the config's multirotor; None for the Flying Platform, or without a
+    config (logs from before the multirotors)."""
+    vehicle = (table or {}).get("vehicle")
+    if not isinstance(vehicle, dict) or vehicle.get("kind") != "multirotor":
+        return None
+    rotors = vehicle.get("rotors")
+    width = TICK_DTYPE["u"].shape[0]
+    if not isinstance(rotors, list) or not 0 < len(rotors) <= width:
+        logger.warning("the config's multirotor has no usable rotor table: u exported as fans")
+        return None
+    return len(rotors)
+
+
+def _topics(extra: Any, motors: int | None) -> tuple[list[Topic], list[np.dtype[Any]]]:
+    """The vehicle's topics (:func:`topics_for`) and their layouts, plus :data:`EXTRA_TOPIC`
+    for a newer log's fields."""
+    topics = list(topics_for(motors))
+    dtypes = [topic_dtype(t) for t in topics]
     if extra is not None:
         topic = Topic(EXTRA_TOPIC, tuple(TopicField(n, n, "") for n in extra.dtype.names))
         try:
@@ -576,11 +617,14 @@ class _Definitions:
 
 
 def _config_messages(
-    w: ULogWriter, text: str | None, source: str, infos: list[tuple[str, Any]]
+    w: ULogWriter,
+    text: str | None,
+    table: dict[str, Any] | None,
+    problem: str | None,
+    infos: list[tuple[str, Any]],
 ) -> _Definitions:
     """The info messages (``infos``, the enums and the config's strings), the config text
     (multi info) and the parameters, with their counts."""
-    table, problem = _parse_config(text, source)
     entries = flatten_config(table) if table is not None else ConfigEntries((), ())
     if problem:
         infos = [*infos, ("export.config_problem", problem)]

@@ -162,9 +162,10 @@ def test_lockstep_hover_over_can(hover: CanFlight) -> None:
     assert "can_malformed 0" in hover.stderr and "can_crc 0" in hover.stderr
     # esc.Status and actuator.Status in the tick log, as the emulated nodes report them.
     sent = hover.log.records[hover.log.records["sent"] == 1][30:]
-    assert np.isfinite(sent["esc_rpm"]).all() and (sent["esc_rpm"] > 1000).all()
-    assert np.isfinite(sent["esc_current_a"]).all() and (sent["esc_current_a"] > 0).all()
-    assert (sent["esc_age_s"] < 0.2).all() and (sent["servo_age_s"] < 0.2).all()
+    fans = slice(0, 3)  # the three fans' slots; NaN in the rest
+    assert (sent["esc_rpm"][:, fans] > 1000).all() and np.isnan(sent["esc_rpm"][:, 3:]).all()
+    assert (sent["esc_current_a"][:, fans] > 0).all()
+    assert (sent["esc_age_s"][:, fans] < 0.2).all() and (sent["servo_age_s"] < 0.2).all()
     assert np.isfinite(sent["servo_position_rad"]).all()
     assert (np.abs(sent["servo_position_rad"]) <= LIMIT + 1e-3).all()
 

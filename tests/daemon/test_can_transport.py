@@ -196,8 +196,9 @@ def test_x500_four_escs_no_array_command_on_the_virtual_bus(tmp_path: Path) -> N
     assert raws == [(0, 4096, 8191, 8191)] * 3 + [(0, 0, 0, 0)] * 3
     row = np.zeros(1, dtype=TICK_DTYPE)[0]
     be.fill_status(row, time.monotonic())
-    # The tick log holds 3 ESCs: the first three motors; no servo: NaN.
-    assert row["esc_rpm"].tolist() == [1000, 2000, 3000]
+    # Every motor's status in the tick log, the slots past the fourth NaN; no servo: NaN.
+    assert row["esc_rpm"][:4].tolist() == [1000, 2000, 3000, 4000]
+    assert np.isnan(row["esc_rpm"][4:]).all() and np.isnan(row["esc_age_s"][4:]).all()
     assert np.isnan(row["servo_position_rad"]).all() and math.isnan(row["servo_age_s"])
     cmds = read_commands(tmp_path / "quad.log", esc_indices=(0, 1, 2, 3), actuator_ids=())
     assert cmds.motor_raw.shape == (6, 4) and cmds.servo_rad.shape == (6, 0)

@@ -115,25 +115,53 @@ def test_old_format_tick_logs_still_read(tmp_path: Path) -> None:
     rows = np.zeros(20, dtype=old_dtype)
     for n in old_dtype.names or ():
         rows[n] = new.records[n]
+    old = read_tick_log(_write_log(tmp_path / "old.ihtl", rows))
+    assert len(old.records) == 20 and old.ignored_bytes == 0
+    assert list(old.records["tick"]) == list(range(20))
+    assert np.isnan(old.current_records()["esc_rpm"]).all()
+
+
+def _write_log(path: Path, rows: np.ndarray) -> Path:
+    """A tick log of ``rows`` in their own dtype (an older layout), CRCs made here."""
     import json
     import struct
     import zlib
 
     raw = bytearray(rows.tobytes())
-    size = old_dtype.itemsize
-    for k in range(20):
+    size = rows.dtype.itemsize
+    for k in range(len(rows)):
         crc = zlib.crc32(raw[k * size : (k + 1) * size - 4])
         struct.pack_into("<I", raw, (k + 1) * size - 4, crc)
     header = json.dumps(
         {"format": 1, "dtype": [list(d) if len(d) == 2 else [d[0], d[1], list(d[2])]
-                                for d in old_dtype.descr], "record_size": size}
+                                for d in rows.dtype.descr], "record_size": size}
     ).encode()  # fmt: skip
-    path = tmp_path / "old.ihtl"
     path.write_bytes(b"IHMPCTL1" + struct.pack("<I", len(header)) + header + bytes(raw))
-    old = read_tick_log(path)
-    assert len(old.records) == 20 and old.ignored_bytes == 0
-    assert list(old.records["tick"]) == list(range(20))
-    assert np.isnan(old.current_records()["esc_rpm"]).all()
+    return path
+
+
+def test_a_log_with_three_esc_slots_reads_them_first_and_nan_after(tmp_path: Path) -> None:
+    """Logs before the multirotors had room for the Flying Platform's three ESCs."""
+    from daemon.ticklog import ESC_SLOTS, TICK_DTYPE
+    from mpc.models.multirotor import MAX_ROTORS
+
+    assert ESC_SLOTS == MAX_ROTORS  # every rotor of any multirotor has its slot
+    three = np.dtype([(n, t, (3,)) if n.startswith("esc_") else (n, t, *shape)
+                      for n, t, *shape in TICK_DTYPE.descr])  # fmt: skip
+    assert three.itemsize == TICK_DTYPE.itemsize - 3 * (ESC_SLOTS - 3) * 4
+    rows = np.zeros(5, dtype=three)
+    rows["tick"] = np.arange(5)
+    rows["esc_rpm"] = [[1000.0, 2000.0, 3000.0]] * 5
+    rows["esc_age_s"] = 0.05
+    rows["u"] = 7.0
+    log = read_tick_log(_write_log(tmp_path / "three.ihtl", rows))
+    assert log.records.dtype == three and log.missing_fields == ()
+    cur = log.current_records()
+    assert cur.dtype == TICK_DTYPE and list(cur["tick"]) == list(range(5))
+    assert cur["esc_rpm"][:, :3].tolist() == [[1000.0, 2000.0, 3000.0]] * 5
+    assert np.isnan(cur["esc_rpm"][:, 3:]).all() and np.isnan(cur["esc_current_a"][:, 3:]).all()
+    assert (cur["esc_age_s"][:, :3] == np.float32(0.05)).all()
+    assert (cur["u"] == 7.0).all()
 
 
 # ===================================================================== the packed row (issue 15)

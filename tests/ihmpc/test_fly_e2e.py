@@ -101,8 +101,10 @@ def test_fly_lockstep_over_can(can_flight: tuple[Path, dict[str, object], int]) 
     r = log.records[log.records["sent"] == 1]
     for name in CAN_STATUS_FIELDS:
         v = r[name].reshape(len(r), -1)
-        assert np.isfinite(v[30:]).all(), name  # 10 Hz status: all heard within 0.3 s
-    assert (r["esc_rpm"][30:] > 1000).all() and (r["esc_age_s"][30:] < 0.2).all()
+        heard = v[:, :3] if name.startswith("esc_") else v  # 3 fans; no ESC in the other slots
+        assert np.isfinite(heard[30:]).all(), name  # 10 Hz status: all heard within 0.3 s
+        assert np.isnan(v[:, heard.shape[1] :]).all(), name
+    assert (r["esc_rpm"][30:, :3] > 1000).all() and (r["esc_age_s"][30:, :3] < 0.2).all()
     assert (np.abs(r["servo_position_rad"][30:]) <= math.radians(12.0)).all()
 
 

@@ -32,11 +32,13 @@ from ihmpc.ulog_export import (
     parse_events,
     records_from_columns,
     topic_dtype,
+    topics_for,
     ulog_timestamps,
 )
 from ihmpc.ulog_writer import LogLevel, ULogError, ULogWriter, format_string, split_utf8
 
 DATA = Path(__file__).resolve().parents[1] / "data"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 BIN = Path(sys.executable).parent
 MODE_NAMES = ["WAIT_LINK", "WAIT_STATE", "ACTIVE", "HOLD", "FAILSAFE"]
 STATUS_NAMES = {"0": "certified", "1": "uncertified", "6": "hold", "7": "no_plan"}
@@ -238,9 +240,11 @@ def _export(tmp_path: Path, tick_log: Path, events: list[str] | None = None) -> 
 # -- the export ---------------------------------------------------------------------------------
 
 
-def test_every_tick_field_is_in_one_topic_once() -> None:
+@pytest.mark.parametrize("motors", [None, *range(1, 10)])
+def test_every_tick_field_is_in_one_topic_once(motors: int | None) -> None:
+    topics = topics_for(motors)
     covered: dict[str, list[int]] = {}
-    for topic in TOPICS:
+    for topic in topics:
         for f in topic.fields:
             width = int(np.prod(TICK_DTYPE[f.source].shape))
             covered.setdefault(f.source, []).extend(range(f.start, f.start + (f.count or width)))
@@ -248,8 +252,38 @@ def test_every_tick_field_is_in_one_topic_once() -> None:
         width = int(np.prod(TICK_DTYPE[name].shape))
         assert sorted(covered.pop(name)) == list(range(width)), name
     assert covered == {}
-    names = [f.name for t in TOPICS for f in t.fields]
+    names = [f.name for t in topics for f in t.fields]
     assert len(names) == len(set(names))
+    assert [t.name for t in topics] == [t.name for t in TOPICS]
+
+
+def test_a_multirotor_flight_names_its_rotor_thrusts(tmp_path: Path) -> None:
+    """An x500's u is four rotor thrusts (then NaN), not three fans' vectors; every motor's
+    ESC status has its slot."""
+    config = (CONFIGS / "x500.toml").read_text()
+    records = _varied()
+    records["u"][:, 4:] = np.nan
+    tick_log = _write_log(tmp_path / "x500", records, config_text=config, output="can")
+    out, summary = _export(tmp_path, tick_log)
+    ulog = ULog(str(out))
+    columns = {d.name: d.data for d in ulog.data_list}
+    inputs = columns["ihmpc_input"]
+    assert sorted(k for k in inputs if k.startswith("u_")) == [
+        *(f"u_motor_thrust_n[{i}]" for i in range(4)),
+        *(f"u_unused[{i}]" for i in range(5)),
+    ]
+    expected = read_tick_log(tick_log).current_records()
+    assert np.array_equal(_bits(inputs["u_motor_thrust_n[3]"]), _bits(expected["u"][:, 3]))
+    assert np.array_equal(
+        _bits(columns["ihmpc_can"]["esc_rpm[3]"]), _bits(expected["esc_rpm"][:, 3])
+    )
+    assert records_from_columns(columns).tobytes() == expected.tobytes()
+    info = ulog.msg_info_dict
+    assert info["export.vehicle"] == "multirotor, 4 motors"
+    assert info["unit.ihmpc_input.u_motor_thrust_n"] == "N"
+    assert summary.records == len(records)
+    with pytest.raises(ValueError, match="room for 1 to 9"):
+        topics_for(10)
 
 
 def test_every_field_of_every_record_is_bit_exact(tmp_path: Path) -> None:
