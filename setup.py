@@ -4,6 +4,8 @@
 ``mpc`` uses its pure-Python kernels (docs/performance.md, "Compiled kernels").
 """
 
+import sys
+
 from setuptools import Extension, setup
 
 setup(
@@ -13,6 +15,8 @@ setup(
             ["mpc/_kernels.c"],
             # No fused multiply-adds behind our back: the same results on every architecture.
             extra_compile_args=["-O3", "-ffp-contract=off", "-std=c99"],
+            # dlopen/dlsym (DAQP's C entry, mpc/_kernels.c): in libdl before glibc 2.34.
+            libraries=["dl"] if sys.platform.startswith("linux") else [],
             optional=True,
         )
     ]

@@ -14,6 +14,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <float.h>
+#include <limits.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -1452,7 +1453,132 @@ static PyObject *k_daqp_sense(PyObject *mod, PyObject *const *args, Py_ssize_t n
     Py_RETURN_NONE;
 }
 
+/* ---------------------------------------------------------------- DAQP, called directly --
+ *
+ * daqp.solve's C entry (daqp_quadprog) taken from the daqp extension already loaded in the
+ * process (its symbols are exported): the same compiled solver, so the same iterates and
+ * results bit for bit, without the Cython wrapper's per-call memoryviews, arrays and dict
+ * (~5 µs a call). The structs are DAQP 0.11's (csrc/include/types.h and api.h of its sdist,
+ * MIT licence); mpc/_native.py binds only a daqp whose version it knows to have them. */
+#include <dlfcn.h>
+
+typedef struct {
+    int n, m, ms;
+    double *H, *f, *A, *bupper, *blower;
+    int *sense, *break_points;
+    int nh, problem_type;
+} DaqpProblem;
+
+typedef struct {
+    double primal_tol, dual_tol, zero_tol, pivot_tol, progress_tol;
+    int cycle_tol, iter_limit;
+    double fval_bound, eps_prox, eta_prox, rho_soft, rel_subopt, abs_subopt, sing_tol,
+        refactor_tol, time_limit, w_soft;
+    int eq_reduction, presolve;
+} DaqpSettings;
+
+typedef struct {
+    double *x, *lam, fval, soft_slack;
+    int exitflag, iter, nodes;
+    double solve_time, setup_time;
+} DaqpResult;
+
+static void (*daqp_quadprog_fn)(DaqpResult *, DaqpProblem *, DaqpSettings *);
+static void (*daqp_defaults_fn)(DaqpSettings *);
+
+/* daqp_bind(path of the loaded daqp extension) -> True when both entries were found */
+static PyObject *k_daqp_bind(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 1 || !PyUnicode_Check(args[0]))
+        return PyErr_Format(PyExc_TypeError, "daqp_bind: the extension's path");
+    const char *path = PyUnicode_AsUTF8(args[0]);
+    if (!path) return NULL;
+    void *lib = dlopen(path, RTLD_NOW | RTLD_LOCAL);
+    if (!lib) return PyErr_Format(PyExc_ImportError, "daqp_bind: %s", dlerror());
+    void *solve = dlsym(lib, "daqp_quadprog"), *defaults = dlsym(lib, "daqp_default_settings");
+    if (!solve || !defaults) {
+        dlclose(lib);
+        Py_RETURN_FALSE;
+    }
+    /* The handle stays open: the functions are used for the process's life. */
+    *(void **)&daqp_quadprog_fn = solve;
+    *(void **)&daqp_defaults_fn = defaults;
+    Py_RETURN_TRUE;
+}
+
+/* daqp_solve(G (m, n), upper (m,), lower (m,), warm int8 (m,) | None, primal_tol,
+ *            x out (n,), lam out (m,), signs out int8 (m,)) -> (exitflag, iterations)
+ * As daqp.solve(None, None, G, upper, lower, sense, primal_tol=primal_tol): the
+ * least-distance problem, warm signs as sense flags (−1 → 3 lower active, +1 → 1), the
+ * multipliers' signs out (an active-set solver's inactive multipliers are exactly 0). */
+static PyObject *k_daqp_solve(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) return PyErr_Format(PyExc_TypeError, "daqp_solve: 8 arguments");
+    if (!daqp_quadprog_fn) return PyErr_Format(PyExc_RuntimeError, "daqp_solve: not bound");
+    double tol = PyFloat_AsDouble(args[4]);
+    if (tol == -1.0 && PyErr_Occurred()) return NULL;
+    Buf g, up, lo, w, x, lam, sg;
+    if (get(args[5], &x, 'd', -1, 1, "x") < 0) return NULL;
+    Py_ssize_t n = N(&x);
+    if (get(args[1], &up, 'd', -1, 0, "upper") < 0) goto s1;
+    Py_ssize_t m = N(&up);
+    if (get(args[0], &g, 'd', m * n, 0, "G") < 0) goto s2;
+    if (get(args[2], &lo, 'd', m, 0, "lower") < 0) goto s3;
+    w.held = 0;
+    if (args[3] != Py_None && get(args[3], &w, 'b', m, 0, "warm") < 0) goto s4;
+    if (get(args[6], &lam, 'd', m, 1, "lam") < 0) goto s5;
+    if (get(args[7], &sg, 'b', m, 1, "signs") < 0) goto s6;
+    if (n > INT_MAX || m > INT_MAX) {
+        PyErr_Format(PyExc_ValueError, "daqp_solve: %zd x %zd is too large", m, n);
+        goto s7;
+    }
+    int *sense = (int *)calloc(m > 0 ? (size_t)m : 1, sizeof(int));
+    if (!sense) {
+        PyErr_NoMemory();
+        goto s7;
+    }
+    if (w.held) {
+        const signed char *wv = (const signed char *)w.view.buf;
+        for (Py_ssize_t i = 0; i < m; i++) sense[i] = wv[i] > 0 ? 1 : (wv[i] < 0 ? 3 : 0);
+    }
+    DaqpProblem qp = {(int)n, (int)m, 0, NULL, NULL, m ? D(&g) : NULL, m ? D(&up) : NULL,
+                      m ? D(&lo) : NULL, m ? sense : NULL, NULL, 0, 0};
+    DaqpSettings settings;
+    daqp_defaults_fn(&settings);
+    settings.primal_tol = tol;
+    DaqpResult res = {D(&x), m ? D(&lam) : NULL, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
+    Py_BEGIN_ALLOW_THREADS /* as daqp.solve: another thread may run meanwhile */
+    daqp_quadprog_fn(&res, &qp, &settings);
+    Py_END_ALLOW_THREADS
+    free(sense);
+    signed char *sv = (signed char *)sg.view.buf;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double v = D(&lam)[i];
+        sv[i] = (signed char)(v > 0.0 ? 1 : (v < 0.0 ? -1 : 0));
+    }
+    release(&sg), release(&lam), release(&w), release(&lo), release(&g), release(&up);
+    release(&x);
+    return Py_BuildValue("(ii)", res.exitflag, res.iter);
+s7:
+    release(&sg);
+s6:
+    release(&lam);
+s5:
+    release(&w);
+s4:
+    release(&lo);
+s3:
+    release(&g);
+s2:
+    release(&up);
+s1:
+    release(&x);
+    return NULL;
+}
+
 static PyMethodDef module_methods[] = {
+    {"daqp_bind", (PyCFunction)(void (*)(void))k_daqp_bind, METH_FASTCALL,
+     "find DAQP's C entry in its loaded extension"},
+    {"daqp_solve", (PyCFunction)(void (*)(void))k_daqp_solve, METH_FASTCALL,
+     "daqp.solve's least-distance call, directly"},
     {"finite", (PyCFunction)(void (*)(void))k_finite, METH_FASTCALL, "all finite"},
     {"equal", (PyCFunction)(void (*)(void))k_equal, METH_FASTCALL, "element-wise equal"},
     {"active_set", (PyCFunction)(void (*)(void))k_active_set, METH_FASTCALL,

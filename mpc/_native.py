@@ -9,8 +9,11 @@ extension an import error instead of a fallback.
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
+from collections.abc import Callable
 from types import ModuleType
+from typing import Any
 
 ENVIRONMENT = "IHMPC_KERNELS"
 """``auto`` (default), ``native`` or ``python``."""
@@ -64,3 +67,37 @@ def select(use_native: bool | None) -> ModuleType | None:
     if compiled is None:
         raise ImportError(f"compiled kernels requested but mpc._kernels is not built: {_missing}")
     return compiled
+
+
+#: DAQP releases whose C structs (DAQPProblem, DAQPSettings, DAQPResult) mpc/_kernels.c
+#: declares: only these are called directly; any other goes through ``daqp.solve``.
+DAQP_DIRECT_VERSIONS = frozenset({"0.11.0"})
+
+_daqp_direct: dict[int, Callable[..., Any] | None] = {}
+
+
+def daqp_direct(kernels: ModuleType | None, daqp: ModuleType) -> Callable[..., Any] | None:
+    """``kernels.daqp_solve`` bound to the loaded ``daqp`` extension's C entry, or None: no
+    compiled kernels, a DAQP release whose structs are not known here, or an extension that
+    does not export ``daqp_quadprog`` (then ``daqp.solve`` is called, the same solver)."""
+    if kernels is None:
+        return None
+    key = id(kernels)
+    if key not in _daqp_direct:
+        _daqp_direct[key] = _bind(kernels, daqp)
+    return _daqp_direct[key]
+
+
+def _bind(kernels: ModuleType, daqp: ModuleType) -> Callable[..., Any] | None:
+    try:
+        version = importlib.metadata.version("daqp")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    path = getattr(daqp, "__file__", None)
+    if version not in DAQP_DIRECT_VERSIONS or not path or not hasattr(kernels, "daqp_bind"):
+        return None
+    try:
+        bound = kernels.daqp_bind(path)
+    except ImportError:
+        return None
+    return kernels.daqp_solve if bound else None

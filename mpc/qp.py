@@ -112,6 +112,9 @@ class DaqpBackend:
         self._daqp = _import("daqp", "daqp")
         self._tolerance = float(tolerance)
         self._native = _native.select(native)
+        # DAQP's own C entry where the compiled kernels can call it: the same solver as
+        # daqp.solve, without its wrapper (mpc/_kernels.c; tests/mpc/test_kernels.py).
+        self._direct = _native.daqp_direct(self._native, self._daqp)  # type: ignore[arg-type]
 
     def solve(
         self,
@@ -120,6 +123,14 @@ class DaqpBackend:
         upper: FloatArray,
         warm: NDArray[np.int8] | None = None,
     ) -> QPResult:
+        direct = self._direct
+        if direct is not None:
+            m, n = G.shape
+            x, duals, signs = np.empty(n), np.empty(m), np.empty(m, dtype=np.int8)
+            exitflag, iterations = direct(G, upper, lower, warm, self._tolerance, x, duals, signs)
+            if exitflag >= 1:
+                return QPResult(x, duals, signs, "optimal", iterations)
+            return QPResult(None, duals, signs, _failure(exitflag), iterations)
         # DAQP's sense flags: 1 = active, 2 = lower; so 1 upper-active, 3 lower-active.
         k = self._native
         sense = None
@@ -150,8 +161,12 @@ class DaqpBackend:
         iterations = int(info["iterations"])
         if exitflag >= 1:
             return QPResult(np.asarray(x, dtype=np.float64), duals, signs, "optimal", iterations)
-        status = "infeasible" if exitflag == -1 else "error"
-        return QPResult(None, duals, signs, status, iterations)
+        return QPResult(None, duals, signs, _failure(exitflag), iterations)
+
+
+def _failure(exitflag: int) -> str:
+    """QPResult.status of a DAQP exit flag below 1 (−1: primal infeasible)."""
+    return "infeasible" if exitflag == -1 else "error"
 
 
 class PiqpBackend:

@@ -244,6 +244,55 @@ def test_solves_agree(vehicle: str) -> None:
 
 
 @compiled
+def test_daqp_called_directly_is_daqp_solve_bit_for_bit() -> None:
+    """The compiled kernels call DAQP's C entry in the daqp extension itself: the same solver,
+    so every result must be daqp.solve's to the last bit (x, multipliers, signs, iterations,
+    status), with and without warm starts, feasible or not, with no rows."""
+    from mpc.qp import DaqpBackend
+
+    problem, _ = _pair(FlyingPlatform())
+    n = problem.n_free
+    direct = DaqpBackend(n, native=True, tolerance=1e-5)
+    if direct._direct is None:
+        import importlib.metadata
+
+        pytest.skip(f"daqp {importlib.metadata.version('daqp')}: not called directly")
+    wrapped = DaqpBackend(n, native=True, tolerance=1e-5)
+    wrapped._direct = None  # daqp.solve, as without the compiled kernels
+    rng = np.random.default_rng(11)
+    statuses: set[str] = set()
+    warm_started = active = 0
+    for k in range(120):
+        times = np.concatenate([problem._initial_times, rng.uniform(0.0, 4.0, k % 9)])
+        x = rng.normal(size=problem.n_states) * (0.02 + 0.1 * (k % 4))  # most feasible
+        base = (problem._KF @ x).reshape(problem.n_constraints, problem.basis.size)
+        G, lo, hi, _ = problem._sampled_rows(times, base, None, False)
+        G, lo, hi = G.copy(), lo.copy(), hi.copy()
+        if k % 17 == 0:  # contradictory bounds on one row: infeasible
+            lo[0], hi[0] = 1.0, -1.0
+        warm = None
+        if k % 3:
+            warm = rng.choice(np.array([-1, 0, 0, 0, 1], dtype=np.int8), size=G.shape[0])
+            warm_started += 1
+        a = direct.solve(G, lo, hi, warm)
+        b = wrapped.solve(G, lo, hi, warm)
+        statuses.add(a.status)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        if a.status != "optimal":  # no solution; DAQP leaves the multipliers undefined
+            assert a.x is None and b.x is None
+            continue
+        assert a.x is not None and b.x is not None and a.x.tobytes() == b.x.tobytes()
+        assert a.duals.tobytes() == b.duals.tobytes() and a.signs.tobytes() == b.signs.tobytes()
+        active += int(np.count_nonzero(a.signs) > 0)
+    assert statuses == {"optimal", "infeasible"} and warm_started > 50 and active > 30
+    empty = np.zeros((0, n))
+    a = direct.solve(empty, np.zeros(0), np.zeros(0), None)
+    b = wrapped.solve(empty, np.zeros(0), np.zeros(0), None)
+    assert a.status == b.status == "optimal" and a.x is not None and b.x is not None
+    assert a.x.tobytes() == b.x.tobytes() and a.duals.size == 0
+
+
+@compiled
 def test_rows_agree_with_and_without_the_governor() -> None:
     native, python = _pair(FlyingPlatform())
     rng = np.random.default_rng(5)
