@@ -2,7 +2,8 @@
 
 ``ihmpc bench mpc``, the controller in a nominal linear simulation; ``ihmpc fly``, a loopback
 flight of ``ihmpcd`` against ``ihmpc-sitl``; ``ihmpc replay``, a recorded flight fed back through
-the controller; ``ihmpc plot``, a flight's figure. docs/flights.md describes the last three.
+the controller; ``ihmpc plot``, a flight's figure. docs/flights.md describes the last three;
+``ihmpc campaign``, many flights against perturbed plants, docs/campaign.md.
 
 A usage error, an unreadable or invalid file and a file or folder that cannot be written are
 each one line on stderr naming the flag, the file or the key, and exit status 2, found before
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, TextIO
 
 if TYPE_CHECKING:
+    from .campaign_spec import CampaignSpec
     from .fly import Progress
 
 # One BLAS thread: OpenBLAS's pool turns microsecond LAPACK calls into millisecond stalls on
@@ -304,10 +306,12 @@ def _fly(args: argparse.Namespace) -> int:
     import tempfile
 
     from .flightlog import load_flight
-    from .fly import FlightError, FlightSpec, check_spec, fly
+    from .fly import FlightError, FlightSpec, applied_perturbation, check_spec, fly
     from .metrics import format_summary, summarize
 
     if args.ulog is not None:
+        if args.perturbation is not None:
+            raise _UsageError("--perturbation: a replayed log has no plant to perturb")
         return _fly_ulog(args, Path(args.ulog), lockstep=args.lockstep)
     spec = FlightSpec(
         scenario=args.scenario,
@@ -319,6 +323,7 @@ def _fly(args: argparse.Namespace) -> int:
         tick_on_state=True if args.tick_on_state else None,
         output=args.output,
         signing=args.signing,
+        perturbation=Path(args.perturbation) if args.perturbation is not None else None,
     )
     try:  # the files before the banner, as given: a bad one is one line
         check_spec(spec)
@@ -352,17 +357,159 @@ def _fly(args: argparse.Namespace) -> int:
             print(f"ihmpc fly: {failure}", file=sys.stderr)
             return 1
         summary = summarize(load_flight(log_dir))
+        perturbation = applied_perturbation(log_dir)
         out = sys.stderr if args.json == "-" else sys.stdout
         print(f"flown in {result.wall_s:.1f} s of wall time", file=out)
         print(format_summary(summary), file=out)
+        if perturbation is not None:
+            print(f"plant perturbation      {_describe_perturbation(perturbation)}", file=out)
         if args.json is not None:
-            _write_json(summary_json, summary.to_json())
+            _write_json(summary_json, {**summary.to_json(), "perturbation": perturbation})
         if plot is not None:
             from .plot import plot_flight
 
             plot_flight(log_dir, plot)
             print(f"plot: {plot}", file=out)
     return 0
+
+
+def _describe_perturbation(table: dict[str, object]) -> str:
+    """The applied perturbation's keys that are not identity, as the SITL logs them."""
+    from sitl.perturbation import Perturbation, parse_perturbation
+
+    try:
+        return parse_perturbation({"perturbation": table}).describe()
+    except ValueError:  # written by the SITL itself: only a hand-edited log gets here
+        return str(table) if table != Perturbation().to_table() else "none"
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    """``ihmpc campaign``: fly a campaign (or resume it), re-fly one flight, or compare two."""
+    from configs.files import ConfigError, writable_dir
+
+    from .campaign import CampaignInterruptedError, read_journal, run_campaign
+    from .campaign_report import (
+        compare_rows,
+        plot_distributions,
+        read_table,
+        write_summary,
+        write_table,
+    )
+    from .campaign_spec import SpecError, load_spec
+
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as exc:
+        raise _UsageError(str(exc)) from None
+    flights = spec.flights if args.flights is None else args.flights
+    for flag, value in (("--flights", args.flights), ("--workers", args.workers)):
+        if value is not None and value < 1:
+            raise _UsageError(f"{flag} {value}: must be >= 1")
+    if args.timeout is not None and not args.timeout > 0:
+        raise _UsageError(f"--timeout {args.timeout}: must be > 0 s")
+    if args.reflight is not None and not 0 <= args.reflight < flights:
+        raise _UsageError(f"--reflight {args.reflight}: not a flight of 0 … {flights - 1}")
+    try:
+        out = writable_dir(args.out or f"campaign-{spec.name}").resolve()
+    except ConfigError as exc:
+        raise _UsageError(f"--out {exc}") from None
+    if args.cluster is not None:
+        try:
+            import distributed  # noqa: F401 (an extra: say so before anything runs)
+        except ImportError as exc:
+            raise _UsageError(
+                f"--cluster: {exc}; install the campaign extra: pip install -e '.[campaign]'"
+            ) from None
+    if args.compare is not None:
+        other = Path(args.compare)
+        try:
+            differences = compare_rows(read_table(out), read_table(other))
+        except (OSError, ValueError) as exc:
+            raise _UsageError(f"--compare: {exc}") from None
+        for line in differences[:50]:
+            print(line)
+        print(f"{out} and {other}: " + ("the same rows" if not differences else
+              f"{len(differences)} differences"))  # fmt: skip
+        return 0 if not differences else 1
+    if args.reflight is not None:
+        return _reflight(spec, out, args.reflight, args.timeout, read_journal(out))
+    where = (
+        f"cluster {args.cluster}" if args.cluster else f"{args.workers or os.cpu_count()} workers"
+    )
+    print(
+        f"ihmpc campaign: {spec.name}, {flights} flights of {', '.join(spec.scenarios)},"
+        f" {where}, results in {out}",
+        file=sys.stderr,
+    )
+    status = 0
+    try:
+        result = run_campaign(
+            spec, out, flights=flights, workers=args.workers, cluster=args.cluster,
+            timeout_s=args.timeout, progress=sys.stderr,
+            notice=lambda text: print(f"ihmpc campaign: {text}", file=sys.stderr),
+        )  # fmt: skip
+        rows = result.rows
+        print(
+            f"flown {result.flown} flights in {result.wall_s:.1f} s of wall time", file=sys.stderr
+        )
+    except CampaignInterruptedError as exc:
+        rows = sorted(read_journal(out).values(), key=lambda r: int(r["index"]))
+        print(
+            f"\nihmpc campaign: interrupted ({exc}): {len(rows)} of {flights} flights finished;"
+            " the same command resumes it",
+            file=sys.stderr,
+        )
+        status = 130
+    except SpecError as exc:
+        raise _UsageError(str(exc)) from None
+    table = write_table(rows, out)
+    print(write_summary(rows, out, spec_path=args.spec))
+    plot = plot_distributions(rows, out / "distributions.png")
+    print(f"table {table}, summary {out / 'summary.txt'}" + (f", plots {plot}" if plot else ""))
+    if status == 0 and any(r.get("error") for r in rows):
+        status = 1
+    return status
+
+
+def _reflight(
+    spec: CampaignSpec,
+    out: Path,
+    index: int,
+    timeout: float | None,
+    journal: dict[int, dict[str, object]],
+) -> int:
+    """One flight of a campaign flown again alone, compared with the campaign's row."""
+    from .campaign import default_timeout_s, make_task, run_flight
+    from .campaign_report import compare_rows
+
+    task = make_task(
+        spec, index, out / "reflight",
+        timeout_s=default_timeout_s(spec) if timeout is None else timeout,
+    )  # fmt: skip
+    print(f"ihmpc campaign: flight {index} alone: {task.command()}", file=sys.stderr)
+    row = run_flight(task)
+    if row["error"]:
+        print(f"ihmpc campaign: flight {index}: {row['error']}", file=sys.stderr)
+        return 1
+    shown = (
+        "scenario", "noise_seed", "rms_position_error_m", "max_position_error_m",
+        "recovery_time_s", "input_bound_violation", "certified_fraction",
+        "final_position_error_m", "ticks_without_plan", "supervisor_transitions",
+    )  # fmt: skip
+    for key in shown:
+        print(f"{key:<24}{row[key]}")
+    if index not in journal:
+        print(f"flight {index} is not in {out}'s journal yet: nothing to compare with")
+        return 0
+    differences = compare_rows([journal[index]], [row])
+    for line in differences:
+        print(line)
+    print(
+        f"the same figures as the campaign's flight {index}"
+        if not differences
+        else f"{len(differences)} figures differ from the campaign's flight {index}"
+    )
+    return 0 if not differences else 1
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -510,6 +657,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="MAVLink 2 signing on the link (a fresh key; the SITL signs with pymavlink's code)",
     )
     fly.add_argument(
+        "--perturbation",
+        default=None,
+        metavar="FILE.toml",
+        help="perturb the SITL's plant (mass, inertia, actuators, sensors; docs/sitl.md); the"
+        " controller keeps its model",
+    )
+    fly.add_argument(
         "--ulog",
         default=None,
         metavar="FLIGHT.ulg",
@@ -522,6 +676,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="--ulog: the first state's north/east at 0, 0 (first) or as logged (log)",
     )
     fly.set_defaults(func=_fly)
+
+    campaign = sub.add_parser(
+        "campaign",
+        help="many lockstep flights with perturbed plants, in parallel (docs/campaign.md)",
+        description="Fly a campaign: scenarios x seeds x perturbation distributions, N lockstep"
+        " flights on a local pool or a Dask cluster; resumes an interrupted one.",
+    )
+    campaign.add_argument("spec", metavar="SPEC.toml", help="campaign file, or a shipped name")
+    campaign.add_argument("--flights", type=int, default=None, help="N (default: the spec's)")
+    campaign.add_argument(
+        "--workers", type=int, default=None, help="flights at a time (default: the core count)"
+    )
+    campaign.add_argument(
+        "--out", default=None, metavar="DIR", help="results (default: ./campaign-NAME)"
+    )
+    campaign.add_argument(
+        "--cluster", default=None, metavar="ADDRESS", help="a Dask scheduler (tcp://host:port)"
+    )
+    campaign.add_argument(
+        "--timeout", type=float, default=None, metavar="S", help="wall-time limit of a flight"
+    )
+    campaign.add_argument(
+        "--reflight", type=int, default=None, metavar="INDEX",
+        help="fly flight INDEX alone and compare it with the campaign's row",
+    )  # fmt: skip
+    campaign.add_argument(
+        "--compare", default=None, metavar="DIR",
+        help="compare --out's rows with DIR's (the flights' figures, not the timings)",
+    )  # fmt: skip
+    campaign.set_defaults(func=_campaign)
 
     replay = sub.add_parser(
         "replay",

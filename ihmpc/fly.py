@@ -62,6 +62,7 @@ __all__ = [
     "FlightResult",
     "FlightSpec",
     "Progress",
+    "applied_perturbation",
     "check_spec",
     "derive_daemon_config",
     "fly",
@@ -74,6 +75,9 @@ import from it first, as this process does, wherever ``ihmpc fly`` runs."""
 DAEMON_CONFIG_NAME = "ihmpcd.toml"
 OUTPUTS = ("mavlink", "can")
 LINK_TIMEOUT_S = 20.0  # wall time for the SITL to create its pty, s
+ENGAGE_HOLD_MARGIN_S = 0.2
+"""Lockstep: the SITL holds sim time for the OFFBOARD request this long after the daemon's
+``[offboard] stream_before_s`` (its stream starts within a tick or two of t = 0), s."""
 STOP_GRACE_S = 15.0  # wall time between SIGTERM and SIGKILL, s
 
 
@@ -123,6 +127,11 @@ class FlightSpec:
         the daemon runs without the OFFBOARD handshake (the log's modes are the flight's).
     ulog_origin : str
         The SITL's ``--ulog-origin``: ``"first"`` or ``"log"``.
+    perturbation : Path or None
+        A perturbation file for the SITL's plant (its ``--perturbation``; sitl/perturbation.py,
+        docs/sitl.md): the controller's model and the daemon are not touched. The SITL writes
+        the perturbation it applied to ``perturbation.toml`` in the log folder
+        (:func:`applied_perturbation`).
     """
 
     scenario: str
@@ -137,6 +146,7 @@ class FlightSpec:
     signing: bool = False
     ulog: Path | None = None
     ulog_origin: str = "first"
+    perturbation: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -396,6 +406,8 @@ def check_spec(spec: FlightSpec) -> float:
 
     if spec.output not in OUTPUTS:
         raise FlightError(f"output {spec.output!r}: not one of {', '.join(OUTPUTS)}")
+    if spec.ulog is not None and spec.perturbation is not None:
+        raise FlightError(f"{spec.perturbation}: a replayed log has no plant to perturb")
     if spec.ulog is not None:
         duration = _ulog_duration(spec)
     else:
@@ -418,9 +430,47 @@ def check_spec(spec: FlightSpec) -> float:
 
             layout = ActuatorMap.for_model(build_model(params)).layout
             check_can_layout(cfg.can, layout, source=str(cfg.path))
+        if spec.perturbation is not None:
+            _check_perturbation(spec.perturbation, params)
     except ValueError as exc:  # daemon.errors.ConfigError, configs.schema.ConfigError
         raise FlightError(str(exc)) from None
     return duration
+
+
+def _check_perturbation(path: Path, params: Any) -> None:
+    """The perturbation file read and checked against the vehicle and the shipped sensors, as
+    the SITL will (``file: perturbation.key: what``)."""
+    from configs.schema import FieldError
+    from configs.vehicle import build_model
+    from sitl.config import ActuatorConfig, SensorConfig
+    from sitl.perturbation import TABLE, PerturbationError, load_perturbation
+    from sitl.vehicle import sim_vehicle
+
+    perturbation = load_perturbation(path)
+    try:
+        perturbation.for_vehicle(sim_vehicle(build_model(params), ActuatorConfig()))
+        perturbation.sensors(SensorConfig())
+    except FieldError as exc:
+        raise PerturbationError(f"{path}: {TABLE}.{exc.key}: {exc.what}") from None
+
+
+def _engage_hold_s(config: Path) -> float:
+    """Sim time at which the SITL waits for the OFFBOARD request in lockstep, s."""
+    from daemon.config import load_config
+
+    return float(load_config(config).offboard.stream_before_s) + ENGAGE_HOLD_MARGIN_S
+
+
+def applied_perturbation(log_dir: Path) -> dict[str, Any] | None:
+    """The perturbation the SITL applied in a flight (its ``perturbation.toml``, every key in
+    full), as a table; None if the flight had none."""
+    from sitl.perturbation import PERTURBATION_FILE_NAME, TABLE
+
+    path = log_dir / PERTURBATION_FILE_NAME
+    if not path.exists():
+        return None
+    table: dict[str, Any] = read_toml(path).get(TABLE, {})
+    return table
 
 
 def fly(
@@ -460,6 +510,7 @@ def fly(
         raise FlightError(f"log folder {exc}") from None
     config = spec.config.resolve()
     for stale in (
+        *log_dir.glob("perturbation.toml"),  # the SITL writes the one it applies
         *log_dir.glob("*.ihtl"),
         *log_dir.glob("*.events"),
         *log_dir.glob("*.tlog"),
@@ -498,8 +549,14 @@ def fly(
         *(["--lockstep"] if spec.lockstep else []),
         *(["--engage-timeout", repr(spec.engage_timeout_s)]
           if spec.lockstep and spec.ulog is None else []),
+        # The daemon polls its OFFBOARD handshake on the wall clock: without the hold, the sim
+        # time of engagement (and so the whole flight) would depend on the machine's speed.
+        *(["--engage-hold", repr(_engage_hold_s(config))]
+          if spec.lockstep and spec.ulog is None else []),
         *can_sitl,
         *([] if key is None else ["--signing-key", str(key)]),
+        *([] if spec.perturbation is None
+          else ["--perturbation", str(spec.perturbation.resolve())]),
         *spec.sitl_args,
     ]  # fmt: skip
     daemon_cmd = [
@@ -512,6 +569,7 @@ def fly(
         **asdict(spec),
         "config": str(config),
         "ulog": None if spec.ulog is None else str(spec.ulog.resolve()),
+        "perturbation": None if spec.perturbation is None else str(spec.perturbation.resolve()),
         "duration_s": duration,
         "sitl_command": sitl_cmd,
         "daemon_command": daemon_cmd,

@@ -24,15 +24,23 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np
 
 from configs import files
+from configs.schema import FieldError
 from configs.vehicle import build_model, load_vehicle_params
 from sitl.clock import LockstepRunner, RealTimeRunner
 from sitl.codec import read_signing_key
 from sitl.config import SitlConfig
 from sitl.link import LinkStats, PtyLink
+from sitl.perturbation import (
+    PERTURBATION_FILE_NAME,
+    TABLE,
+    Perturbation,
+    PerturbationError,
+    load_perturbation,
+)
 from sitl.scenario_file import resolve_scenario, scenario_choices
 from sitl.sim import Simulation, StartCondition
 from sitl.truthlog import TruthLog, truth_columns
-from sitl.vehicle import sim_vehicle
+from sitl.vehicle import SimVehicle, sim_vehicle
 
 logger = logging.getLogger("sitl")
 
@@ -106,6 +114,22 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="without logged set-points, the set-point is the position this long before",
     )
+    parser.add_argument(
+        "--engage-hold",
+        type=float,
+        default=None,
+        metavar="S",
+        help="lockstep: sim time waits at S s until the companion engages (at most [lockstep]"
+        " timeout_s of wall time), so that engagement is repeatable",
+    )
+    parser.add_argument(
+        "--perturbation",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="make the plant differ from the vehicle file by this file's [perturbation] table"
+        " (docs/sitl.md)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -146,6 +170,35 @@ def _configure(args: argparse.Namespace) -> SitlConfig:
     return cfg.with_overrides(path, link=link)
 
 
+def _perturbation(
+    args: argparse.Namespace, cfg: SitlConfig, vehicle: SimVehicle
+) -> Perturbation | None:
+    """``--perturbation``'s, checked against the vehicle and the sensors (None without one).
+
+    Raises
+    ------
+    PerturbationError
+        ``file: perturbation.key: what is wrong``.
+    """
+    if args.perturbation is None:
+        return None
+    perturbation = load_perturbation(args.perturbation)
+    try:
+        perturbation.sensors(cfg.sensors)
+        return perturbation.for_vehicle(vehicle)
+    except FieldError as exc:
+        raise PerturbationError(f"{args.perturbation}: {TABLE}.{exc.key}: {exc.what}") from None
+
+
+def _report_perturbation(perturbation: Perturbation | None, log_dir: Path | None) -> None:
+    """The perturbation applied, in the log and (in full) as ``perturbation.toml``."""
+    if perturbation is None:
+        return
+    logger.info("perturbation: %s", perturbation.describe())
+    if log_dir is not None:
+        (log_dir / PERTURBATION_FILE_NAME).write_text(perturbation.to_toml())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ihmpc-sitl``."""
     args = build_parser().parse_args(argv)
@@ -164,10 +217,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.duration is not None:
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
         key = None if args.signing_key is None else read_signing_key(args.signing_key)
+        perturbation = _perturbation(args, cfg, vehicle)
     except (OSError, ValueError, KeyError) as exc:
         print(f"ihmpc-sitl: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if not _log_dir_ok(args):
+        return EXIT_USAGE
+    if args.engage_hold is not None and not args.engage_hold >= 0.0:  # NaN too
+        print(f"ihmpc-sitl: --engage-hold {args.engage_hold}: must be >= 0 s", file=sys.stderr)
         return EXIT_USAGE
 
     stop = _StopFlag()
@@ -177,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             vehicle.input_names, vehicle.names, vehicle.layout.n_motors, vehicle.layout.n_servos
         )
         log = TruthLog(args.log_dir, columns) if args.log_dir is not None else None
+        _report_perturbation(perturbation, args.log_dir)
     except OSError as exc:
         print(f"ihmpc-sitl: --log-dir {files.os_error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
@@ -196,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
         log=log,
         can=can_bus,
         signing_key=key,
+        perturbation=perturbation,
+        engage_hold_s=args.engage_hold,
     )
     try:
         link = PtyLink(args.link, stats=sim.link_stats)
@@ -268,6 +328,9 @@ def _replay_main(args: argparse.Namespace) -> int:
 
     if args.can_link is not None:
         print("ihmpc-sitl: --ulog: a replayed log has no CAN bus (--can-link)", file=sys.stderr)
+        return EXIT_USAGE
+    if args.perturbation is not None:
+        print("ihmpc-sitl: --ulog: a replayed log has no plant to perturb", file=sys.stderr)
         return EXIT_USAGE
     try:
         cfg = _configure(args)

@@ -11,6 +11,10 @@ Chain per physics step (the actuators integrated exactly, the rigid body with fi
 
 Ground: a flat plane at NED z = ``ground_z_ned_m``; when the vehicle reaches it moving down it is
 held there at rest, level, until the thrust lifts it again.
+
+A :class:`~sitl.perturbation.Perturbation` makes the plant differ from the model: the actuators'
+lags, the thrust each motor makes, the servos' offsets (in step 3) and the rigid body
+(:class:`~sitl.perturbation.PerturbedRigidBody`, step 4). Identity changes nothing.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from numpy.typing import NDArray
 
 from sitl.config import ActuatorConfig
 from sitl.geometry import rotation_ned_from_frd
+from sitl.perturbation import Perturbation, PerturbedRigidBody
 from sitl.vehicle import sim_vehicle
 
 logger = logging.getLogger(__name__)
@@ -57,6 +62,13 @@ class Plant:
         Ground plane, NED z, m.
     state : array_like, shape (12,)
         Initial state.
+    perturbation : Perturbation, optional
+        How the plant differs from ``model`` (None or identity: not at all).
+
+    Raises
+    ------
+    configs.schema.FieldError
+        A perturbation that does not fit the vehicle (:meth:`Perturbation.for_vehicle`).
     """
 
     def __init__(
@@ -66,9 +78,26 @@ class Plant:
         *,
         ground_z_ned_m: float,
         state: FloatArray,
+        perturbation: Perturbation | None = None,
     ) -> None:
         self.model = model
         self.vehicle = sim_vehicle(model, actuators)
+        # The rigid body's derivative and the actuator → thrust map; the model's own unless
+        # perturbed (identity wraps nothing: the same floating-point operations as before).
+        self._dynamics = model.dynamics
+        self._motor_gain: FloatArray | None = None
+        self._servo_offset_rad: FloatArray | None = None
+        self.perturbation: Perturbation | None = None
+        if perturbation is not None and not perturbation.is_identity:
+            p = perturbation.for_vehicle(self.vehicle)
+            self.perturbation = p
+            self.vehicle = p.vehicle(self.vehicle)
+            if p.changes_rigid_body:
+                self._dynamics = PerturbedRigidBody(model, p).dynamics
+            if any(g != 1.0 for g in p.motor_thrust_gain):
+                self._motor_gain = np.asarray(p.motor_thrust_gain, dtype=np.float64)
+            if any(o != 0.0 for o in p.servo_offset_rad):
+                self._servo_offset_rad = np.asarray(p.servo_offset_rad, dtype=np.float64)
         v = self.vehicle
         self._lower, self._upper, self._rate = v.lower, v.upper, v.rate
         self._inv_tau_up, self._inv_tau_down = v.inv_tau_up, v.inv_tau_down
@@ -94,7 +123,20 @@ class Plant:
         positions (default: now)."""
         if actuators is None:
             return self._thrust_u.copy()
+        if self._motor_gain is not None or self._servo_offset_rad is not None:
+            actuators = self._produced(actuators)
         return self.vehicle.to_input(actuators)
+
+    def _produced(self, actuators: FloatArray) -> FloatArray:
+        """What perturbed actuators make of their positions: each motor's thrust times its
+        gain, each servo's angle plus its offset."""
+        out = np.array(actuators, dtype=np.float64)
+        m = self.vehicle.n_motors
+        if self._motor_gain is not None:
+            out[:m] *= self._motor_gain
+        if self._servo_offset_rad is not None:
+            out[m:] += self._servo_offset_rad
+        return out
 
     def set_actuators(self, actuators: FloatArray) -> None:
         """Put the actuators (and their commands) at ``actuators`` at once (saturated)."""
@@ -130,7 +172,7 @@ class Plant:
         self, state: FloatArray, thrust_u: FloatArray, disturbance: Disturbance = NO_DISTURBANCE
     ) -> FloatArray:
         """ẋ (12,) of the rigid body at ``state`` under the model's input ``thrust_u``, N."""
-        xdot: FloatArray = self.model.dynamics(
+        xdot: FloatArray = self._dynamics(
             state,
             thrust_u,
             wind_ned_m_s=disturbance.wind_ned_m_s,

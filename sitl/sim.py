@@ -27,6 +27,7 @@ from sitl.hold import HoldController
 from sitl.link import LinkStats, uarts
 from sitl.modes import FlightMode
 from sitl.params import PARAM_VALUE_FRAME_BYTES, ParamServer
+from sitl.perturbation import Perturbation
 from sitl.plant import NO_DISTURBANCE, Disturbance, Plant
 from sitl.px4 import Px4Emulator
 from sitl.scenarios import Scenario, SetpointEvent
@@ -70,6 +71,15 @@ def position_target(
     )  # fmt: skip
 
 
+def _is_mode_request(msg: mavlink2.MAVLink_message) -> bool:
+    """DO_SET_MODE (COMMAND_LONG or COMMAND_INT) or the legacy SET_MODE."""
+    msg_id = msg.get_msgId()
+    if msg_id == mavlink2.MAVLINK_MSG_ID_SET_MODE:
+        return True
+    commands = (mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, mavlink2.MAVLINK_MSG_ID_COMMAND_INT)
+    return msg_id in commands and int(msg.command) == mavlink2.MAV_CMD_DO_SET_MODE
+
+
 @dataclass(frozen=True)
 class StartCondition:
     """Where and how the vehicle starts."""
@@ -102,6 +112,22 @@ class Simulation:
         scenario time counts from that engagement instead of OFFBOARD's.
     signing_key : bytes, optional
         MAVLink 2 signing key of the PX4 and the GCS (pymavlink's signing; link ids 0 and 1).
+    perturbation : Perturbation, optional
+        How the plant and its sensors differ from ``model`` (sitl/perturbation.py); the
+        emulated PX4 (its hold controller, the telemetry's covariances) keeps the model's.
+        None or identity: not at all.
+    engage_hold_s : float, optional
+        Lockstep: engagement happens at the first control period at or after this time. A
+        mode request (DO_SET_MODE, SET_MODE) that arrives earlier is answered then, and sim
+        time waits there until the companion has engaged OFFBOARD, for at most ``[lockstep]
+        timeout_s`` of wall time; so engagement does not depend on when the companion's
+        handshake happens to run on its wall clock (docs/sitl.md, "Lockstep"). None, or a CAN
+        bus (engaged by its first RawCommand): neither.
+
+    Raises
+    ------
+    configs.schema.FieldError
+        A perturbation that does not fit the vehicle or the sensors.
     """
 
     def __init__(
@@ -116,6 +142,8 @@ class Simulation:
         log: TruthLog | None,
         can: CanBusEmulator | None = None,
         signing_key: bytes | None = None,
+        perturbation: Perturbation | None = None,
+        engage_hold_s: float | None = None,
     ) -> None:
         self.model = model
         self.can = can
@@ -127,16 +155,31 @@ class Simulation:
         self.log = log
         self.dt_s = config.physics.dt_s
         self.step_index = 0
+        substeps = config.physics.substeps
+        # The engagement hold (lockstep, MAVLink: with a CAN bus, engagement is its first
+        # RawCommand, which no handshake delays).
+        self._hold_step = (
+            None
+            if engage_hold_s is None or not lockstep or can is not None
+            else math.ceil(engage_hold_s / config.physics.control_period_s - 1e-9) * substeps
+        )
         sensor_seq, tx_seq, rx_seq = np.random.SeedSequence(seed).spawn(3)
         x0 = np.zeros(12)
         x0[0:3] = config.physics.start_position_ned_m
         if not start.airborne:
             x0[2] = config.physics.ground_z_ned_m
         self.plant = Plant(
-            model, config.actuators, ground_z_ned_m=config.physics.ground_z_ned_m, state=x0
+            model,
+            config.actuators,
+            ground_z_ned_m=config.physics.ground_z_ned_m,
+            state=x0,
+            perturbation=perturbation,
         )
+        self.perturbation = self.plant.perturbation
+        """The perturbation applied, every per-actuator key in full; None for none."""
+        sensors = config.sensors if perturbation is None else perturbation.sensors(config.sensors)
         self.hold = HoldController(model)
-        self.sensors = SensorModel(config.sensors, self.dt_s, np.random.default_rng(sensor_seq))
+        self.sensors = SensorModel(sensors, self.dt_s, np.random.default_rng(sensor_seq))
         self.px4 = Px4Emulator(
             config=config.px4,
             max_thrust_n=1.0,
@@ -183,6 +226,7 @@ class Simulation:
             config.link, lockstep=lockstep, tx_seed=tx_seq, rx_seed=rx_seq, stats=self.link_stats
         )
         self._pending: collections.deque[mavlink2.MAVLink_message] = collections.deque()
+        self._deferred: collections.deque[mavlink2.MAVLink_message] = collections.deque()
         self.beacons = 0
         self._setpoint_sent: SetpointEvent | None = None
         self._setpoint_sent_s = -math.inf
@@ -242,17 +286,32 @@ class Simulation:
         now = self.time_s
         handled = False
         can = self.can
-        stop_mavlink = stop_at_complete_setpoint and can is None
+        # The engagement hold: mode requests before it wait for it; at it every message is
+        # handled (the OFFBOARD request comes after the period's setpoint) and the period is
+        # not complete until the companion has engaged.
+        hold = self._hold_step is not None and self.engaged_s is None
+        deferring = hold and self.step_index < (self._hold_step or 0)
+        holding = hold and stop_at_complete_setpoint and self.step_index == self._hold_step
+        while self._deferred and not deferring:  # at the hold (or once past it), first
+            self.px4.handle(self._deferred.popleft(), now)
+            handled = True
+        stop_mavlink = stop_at_complete_setpoint and can is None and not holding
         while self._pending:
             if stop_mavlink and self.px4.complete_setpoint():
                 break
-            self.px4.handle(self._pending.popleft(), now)
+            msg = self._pending.popleft()
+            if deferring and _is_mode_request(msg):
+                self._deferred.append(msg)
+                continue
+            self.px4.handle(msg, now)
             handled = True
         if can is not None:
             handled = can.process(now, stop_at_complete_setpoint=stop_at_complete_setpoint) or (
                 handled and not stop_at_complete_setpoint
             )
         self._submit_replies(now)
+        if holding and self.engaged_s is None:
+            return False
         if stop_at_complete_setpoint:
             if can is not None:  # CAN commands, or the lockstep acknowledgement on MAVLink
                 return handled or self.px4.lockstep_acked

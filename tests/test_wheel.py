@@ -30,6 +30,7 @@ SHIPPED = (
     "configs/sitl.toml",
     "configs/scenarios/corner.toml",
     "configs/scenarios/quick_succession.toml",
+    "configs/campaigns/example.toml",
 )
 
 pytestmark = pytest.mark.slow
