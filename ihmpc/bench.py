@@ -339,7 +339,8 @@ def qp_backend_times(
     two-sided rows, 33 unknowns): ``inactive`` from a small deviation (no constraint active)
     and ``active`` from a 1 m position error (saturated inputs). The backends are called
     directly, so the figures are the solver and its Python binding, not Algorithm 1.
-    ``vehicle``: a configuration file, as :func:`run_mpc_bench`'s.
+    ``vehicle``: a configuration file, as :func:`run_mpc_bench`'s. A backend whose package is
+    not installed (piqp is an extra: no armv7 wheel) has no cases.
     """
     from mpc.qp import make_backend
 
@@ -350,8 +351,11 @@ def qp_backend_times(
     cases = {"inactive": np.full(12, 1e-3), "active": np.eye(12)[0] * 1.0}
     out: dict[str, dict[str, float]] = {}
     for name in ("daqp", "piqp"):
-        backend = make_backend(name, problem.n_free, tolerance=problem.qp_tolerance)
         out[name] = {}
+        try:
+            backend = make_backend(name, problem.n_free, tolerance=problem.qp_tolerance)
+        except ImportError:
+            continue
         for case, x in cases.items():
             base = (problem._KF @ x).reshape(problem.n_constraints, problem.basis.size)
             G, lo, hi, _ = problem._sampled_rows(times, base)

@@ -180,7 +180,11 @@ def _bench(args: argparse.Namespace) -> int:
     qp = qp_backend_times(vehicle=args.config)
     print("one condensed QP (9), median µs:")
     for backend_name, cases in qp.items():
-        print(f"  {backend_name:<6} " + ", ".join(f"{c} {v:.1f}" for c, v in cases.items()))
+        timed = ", ".join(f"{c} {v:.1f}" for c, v in cases.items())
+        print(
+            f"  {backend_name:<6} "
+            + (timed or f"not installed (pip install 'ihmpc[{backend_name}]')")
+        )
     return 0
 
 

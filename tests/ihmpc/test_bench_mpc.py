@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from ihmpc.bench import run_mpc_bench
+from ihmpc.bench import qp_backend_times, run_mpc_bench
 from ihmpc.cli import main
 
 
@@ -55,3 +55,22 @@ def test_bench_with_piqp(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "mpc", "--json", "--backend", "piqp", "--hover-ticks", "30",
                  "--repeats", "1", "--goto-hold-ticks", "20"]) == 0  # fmt: skip
     assert json.loads(capsys.readouterr().out)["backend"] == "piqp"
+
+
+def test_qp_times_without_piqp(monkeypatch: pytest.MonkeyPatch) -> None:
+    """piqp is an extra (no armv7 wheel): the QP timings leave out a backend not installed
+    instead of failing the bench."""
+    import mpc.qp
+
+    real = mpc.qp.make_backend
+
+    def without_piqp(name: str, *args: object, **kwargs: object) -> object:
+        if name == "piqp":
+            raise ImportError("QP backend needs the 'piqp' package")
+        return real(name, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(mpc.qp, "make_backend", without_piqp)
+    times = qp_backend_times(repeats=3)
+    assert times["piqp"] == {}
+    assert set(times["daqp"]) == {"inactive", "active"}
+    assert all(v > 0 for v in times["daqp"].values())
