@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: test lint demo bench wheel clean
+.PHONY: test lint demo bench wheel clean arm-check
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,3 +38,10 @@ wheel: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+
+# Install and run ihmpc in an emulated Debian bookworm root (qemu-user; as root): the tests,
+# the bench, a lockstep flight and, on armhf, callgrind's instruction counts (docs/arm.md).
+# Cached in .cache/arm/$(ARCH); not part of `make test`.
+ARCH ?= armhf
+arm-check:
+	bash arm/check.sh $(ARCH)

@@ -92,6 +92,7 @@ def _import(module: str, package: str) -> object:
     except ImportError as exc:  # pragma: no cover - exercised only where the package is missing
         raise ImportError(
             f"QP backend needs the {package!r} package: pip install {package}"
+            + (" (or the project's extra: pip install 'ihmpc[piqp]')" if package == "piqp" else "")
         ) from exc
 
 

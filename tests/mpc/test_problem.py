@@ -148,6 +148,7 @@ def test_certified_solution_matches_a_densely_sampled_qp(platform: Problem) -> N
 
 
 def test_both_backends_agree(platform: Problem) -> None:
+    pytest.importorskip("piqp", reason="piqp is an extra (ihmpc[piqp]): not on armv7 boards")
     x0 = np.zeros(12)
     x0[1], x0[8] = -0.8, 0.2
     other = Problem(
