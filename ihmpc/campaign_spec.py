@@ -182,14 +182,14 @@ class CampaignSpec:
         return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
     def size(self, key: str) -> int:
-        """How many values the perturbation key ``key`` holds for this vehicle."""
-        if key in ("inertia_scale", "com_offset_m"):
-            return 3
-        if key.startswith("motor_"):
-            return self.n_motors
-        if key.startswith("servo_"):
-            return self.n_servos
-        return 1
+        """How many values the perturbation key ``key`` holds for this vehicle: one per
+        actuator, else as many as its default (``sitl.perturbation.Perturbation``)."""
+        from sitl.perturbation import PER_ACTUATOR_KEYS, actuator_count
+
+        if key in PER_ACTUATOR_KEYS:
+            return actuator_count(key, self.n_motors, self.n_servos)
+        default = _default(key)
+        return len(default) if isinstance(default, tuple) else 1
 
 
 @dataclass(frozen=True)
@@ -236,7 +236,8 @@ def draw(spec: CampaignSpec, index: int) -> FlightDraw:
             values[key] = dist.value
             continue
         x = dist.sample(_stream(spec.seed, index, key), spec.size(key))
-        values[key] = float(x[0]) if key in _SCALAR_KEYS else tuple(float(v) for v in x)
+        scalar = not isinstance(_default(key), tuple)
+        values[key] = float(x[0]) if scalar else tuple(float(v) for v in x)
     perturbation = dataclasses.replace(Perturbation(), **values)
     return FlightDraw(
         index=index,
@@ -246,7 +247,11 @@ def draw(spec: CampaignSpec, index: int) -> FlightDraw:
     )
 
 
-_SCALAR_KEYS = ("mass_scale", "sensor_noise_scale", "sensor_extra_delay_s")
+def _default(key: str) -> Any:
+    """The identity perturbation's value of ``key``."""
+    from sitl.perturbation import Perturbation
+
+    return getattr(Perturbation(), key)
 
 
 # ------------------------------------------------------------------------------ parsing

@@ -57,6 +57,7 @@ __all__ = [
     "Perturbation",
     "PerturbationError",
     "PerturbedRigidBody",
+    "actuator_count",
     "load_perturbation",
     "parse_perturbation",
 ]
@@ -100,6 +101,14 @@ PER_ACTUATOR_KEYS: dict[str, float] = {
     "servo_lag_scale": 1.0,
     "servo_offset_rad": 0.0,
 }
+
+
+def actuator_count(name: str, n_motors: int, n_servos: int) -> int:
+    """How many values the per-actuator key ``name`` holds: one per motor (``motor_*``) or
+    one per servo (``servo_*``)."""
+    return n_motors if name.startswith("motor_") else n_servos
+
+
 """The keys with one value per actuator (motors, or servos), and their identity value."""
 
 
@@ -188,7 +197,7 @@ class Perturbation:
         """
         changes: dict[str, Any] = {}
         for name, neutral in PER_ACTUATOR_KEYS.items():
-            count = n_motors if name.startswith("motor") else n_servos
+            count = actuator_count(name, n_motors, n_servos)
             values: tuple[float, ...] = getattr(self, name)
             if count == 0:
                 if any(v != neutral for v in values):
