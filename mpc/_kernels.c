@@ -483,6 +483,10 @@ static PyObject *Kernel_monotone(Kernel *self, PyObject *const *args, Py_ssize_t
  * candidates of the rows the hull did not prove, 0 elsewhere); -1 a row needs numpy's root
  * finder (nothing else done). new[:n_new]: the candidates, increasing, at which a row passes
  * the QP's bounds, one of each run closer than 1e-9 s. */
+static PyObject *check_core(Kernel *self, const double *c, Py_ssize_t R, const double *lo,
+                            const double *hi, const double *qlo, const double *qhi, double *nw,
+                            double *bp);
+
 static PyObject *Kernel_check(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 7) return PyErr_Format(PyExc_TypeError, "check: 7 arguments");
     Buf b[7];
@@ -499,9 +503,17 @@ static PyObject *Kernel_check(Kernel *self, PyObject *const *args, Py_ssize_t na
         while (got-- > 0) release(&b[got]);
         return NULL;
     }
-    const double *c = D(&b[0]), *lo = D(&b[1]), *hi = D(&b[2]), *qlo = D(&b[3]),
-                 *qhi = D(&b[4]);
-    double *nw = D(&b[5]), *bp = D(&b[6]);
+    PyObject *result = check_core(self, D(&b[0]), R, D(&b[1]), D(&b[2]), D(&b[3]), D(&b[4]),
+                                  D(&b[5]), D(&b[6]));
+    for (int k = 6; k >= 0; k--) release(&b[k]);
+    return result;
+}
+
+/* Kernel_check's work on rows c (R, s): the same (code, n_new, found). */
+static PyObject *check_core(Kernel *self, const double *c, Py_ssize_t R, const double *lo,
+                            const double *hi, const double *qlo, const double *qhi, double *nw,
+                            double *bp) {
+    int s = self->s;
     PyObject *found = NULL, *result = NULL;
     unsigned char *state = calloc((size_t)R + 1, 1); /* 1 hull-open, 2 bad, 3 monotone-open */
     double *t = malloc(sizeof(double) * (size_t)(R * s + 1));
@@ -594,7 +606,6 @@ static PyObject *Kernel_check(Kernel *self, PyObject *const *args, Py_ssize_t na
 done:
     Py_XDECREF(found);
     free(state), free(t), free(f);
-    for (int k = 6; k >= 0; k--) release(&b[k]);
     return result;
 }
 
@@ -1083,6 +1094,37 @@ f1:
  * with the governor one more column (the rows per unit κ̂) and the box row. With start, the
  * outputs are buffers of at least start + rows rows, written from row start (the earlier
  * instants' rows stay: Algorithm 1's next iteration only adds instants). */
+/* The ungoverned rows of instants tv[0..Nt) into G (Nt nc, nf), qlo, qhi (Nt nc,): τ at each
+ * instant from its monomial form, G = τᵀ K N, the bounds less the unconstrained trajectory's
+ * value. Returns whether ξ = 0 satisfies every row. */
+static int rows_plain(const Solver *self, const double *tv, Py_ssize_t Nt, const double *bv,
+                      const double *lo, const double *hi, double *gm, double *l, double *u) {
+    const int s = self->s;
+    const Py_ssize_t nc = self->nc, nf = self->nf;
+    const double *P = self->tau_mono;
+    int feasible = 1;
+    for (Py_ssize_t k = 0; k < Nt; k++) {
+        double t = tv[k], tau[MAX_S], pw[MAX_S], e = exp(-self->lam * t);
+        pw[0] = 1.0;
+        for (int j = 1; j < s; j++) pw[j] = pw[j - 1] * t; /* numpy's times ** powers */
+        for (int i = 0; i < s; i++) {
+            double acc = 0.0;
+            for (int j = 0; j < s; j++) acc += P[i * s + j] * pw[j];
+            tau[i] = acc * e;
+        }
+        /* the instant's block of G is contiguous, like a row of KN_by_tau */
+        combine(self->KNbt, tau, s, nc * nf, gm + k * nc * nf, 0);
+        for (Py_ssize_t r = 0; r < nc; r++) {
+            double off = 0.0;
+            for (int i = 0; i < s; i++) off += bv[r * s + i] * tau[i];
+            double lr = lo[r] - off, ur = hi[r] - off;
+            l[k * nc + r] = lr, u[k * nc + r] = ur;
+            feasible &= lr <= 0.0 && ur >= 0.0;
+        }
+    }
+    return feasible;
+}
+
 static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs, int gov) {
     int want = gov ? 10 : 7;
     if (nargs != want && nargs != want + 1)
@@ -1124,6 +1166,10 @@ static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs
         const double *tv = D(&times), *P = self->tau_mono, *bv = D(&base);
         double *gm = D(&G) + start * cols, *l = D(&qlo) + start, *u = D(&qhi) + start;
         int feasible = 1;
+        if (!gov) {
+            result = PyBool_FromLong(rows_plain(self, tv, Nt, bv, D(&lo), D(&hi), gm, l, u));
+            goto r8;
+        }
         for (Py_ssize_t k = 0; k < Nt; k++) {
             double t = tv[k], tau[MAX_S], pw[MAX_S], e = exp(-self->lam * t);
             pw[0] = 1.0;
@@ -1133,19 +1179,15 @@ static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs
                 for (int j = 0; j < s; j++) acc += P[i * s + j] * pw[j];
                 tau[i] = acc * e;
             }
-            if (!gov) { /* the instant's block of G is contiguous, like a row of KN_by_tau */
-                combine(self->KNbt, tau, s, nc * nf, gm + k * nc * nf, 0);
-            } else {
-                for (Py_ssize_t r = 0; r < nc; r++) {
-                    double *gr = gm + (k * nc + r) * cols, per_r = 0.0;
-                    for (Py_ssize_t j = 0; j < nf; j++) gr[j] = 0.0;
-                    for (int i = 0; i < s; i++) {
-                        const double ti = tau[i], *kr = self->KNbt + i * nc * nf + r * nf;
-                        for (Py_ssize_t j = 0; j < nf; j++) gr[j] += ti * kr[j];
-                        per_r += D(&per)[r * s + i] * ti;
-                    }
-                    gr[nf] = per_r;
+            for (Py_ssize_t r = 0; r < nc; r++) {
+                double *gr = gm + (k * nc + r) * cols, per_r = 0.0;
+                for (Py_ssize_t j = 0; j < nf; j++) gr[j] = 0.0;
+                for (int i = 0; i < s; i++) {
+                    const double ti = tau[i], *kr = self->KNbt + i * nc * nf + r * nf;
+                    for (Py_ssize_t j = 0; j < nf; j++) gr[j] += ti * kr[j];
+                    per_r += D(&per)[r * s + i] * ti;
                 }
+                gr[nf] = per_r;
             }
             for (Py_ssize_t r = 0; r < nc; r++) {
                 double off = 0.0;
@@ -1155,7 +1197,7 @@ static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs
                 feasible &= lr <= 0.0 && ur >= 0.0;
             }
         }
-        if (gov) {
+        {
             double *gr = gm + (nrows - 1) * cols;
             for (Py_ssize_t j = 0; j < nf; j++) gr[j] = 0.0;
             gr[nf] = 1.0;
@@ -1164,6 +1206,7 @@ static PyObject *rows_impl(Solver *self, PyObject *const *args, Py_ssize_t nargs
         }
         result = PyBool_FromLong(feasible);
     }
+r8:
     release(&per);
 r7:
     release(&qhi);
@@ -1505,6 +1548,34 @@ static PyObject *k_daqp_bind(PyObject *mod, PyObject *const *args, Py_ssize_t na
     Py_RETURN_TRUE;
 }
 
+/* The least-distance QP min ½‖x‖² s.t. lower ≤ G x ≤ upper by DAQP: warm signs (or NULL) as
+ * sense flags (−1 → 3 lower active, +1 → 1) in `sense` (m ints of scratch), x (n,) and the
+ * multipliers lam (m,) out, and their signs (an active-set solver's inactive multipliers are
+ * exactly 0; `signs` may be `warm`). Returns DAQP's exit flag; releases the GIL meanwhile,
+ * as daqp.solve does. */
+static int daqp_core(const double *G, Py_ssize_t m, Py_ssize_t n, const double *upper,
+                     const double *lower, const signed char *warm, double tol, double *x,
+                     double *lam, signed char *signs, int *sense, int *iterations) {
+    for (Py_ssize_t i = 0; i < m; i++)
+        sense[i] = warm ? (warm[i] > 0 ? 1 : (warm[i] < 0 ? 3 : 0)) : 0;
+    DaqpProblem qp = {(int)n,  (int)m, 0, NULL, NULL, m ? (double *)G : NULL,
+                      m ? (double *)upper : NULL, m ? (double *)lower : NULL,
+                      m ? sense : NULL, NULL, 0, 0};
+    DaqpSettings settings;
+    daqp_defaults_fn(&settings);
+    settings.primal_tol = tol;
+    DaqpResult res = {x, m ? lam : NULL, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
+    Py_BEGIN_ALLOW_THREADS
+    daqp_quadprog_fn(&res, &qp, &settings);
+    Py_END_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double v = lam[i];
+        signs[i] = (signed char)(v > 0.0 ? 1 : (v < 0.0 ? -1 : 0));
+    }
+    *iterations = res.iter;
+    return res.exitflag;
+}
+
 /* daqp_solve(G (m, n), upper (m,), lower (m,), warm int8 (m,) | None, primal_tol,
  *            x out (n,), lam out (m,), signs out int8 (m,)) -> (exitflag, iterations)
  * As daqp.solve(None, None, G, upper, lower, sense, primal_tol=primal_tol): the
@@ -1535,28 +1606,14 @@ static PyObject *k_daqp_solve(PyObject *mod, PyObject *const *args, Py_ssize_t n
         PyErr_NoMemory();
         goto s7;
     }
-    if (w.held) {
-        const signed char *wv = (const signed char *)w.view.buf;
-        for (Py_ssize_t i = 0; i < m; i++) sense[i] = wv[i] > 0 ? 1 : (wv[i] < 0 ? 3 : 0);
-    }
-    DaqpProblem qp = {(int)n, (int)m, 0, NULL, NULL, m ? D(&g) : NULL, m ? D(&up) : NULL,
-                      m ? D(&lo) : NULL, m ? sense : NULL, NULL, 0, 0};
-    DaqpSettings settings;
-    daqp_defaults_fn(&settings);
-    settings.primal_tol = tol;
-    DaqpResult res = {D(&x), m ? D(&lam) : NULL, 0.0, 0.0, 0, 0, 0, 0.0, 0.0};
-    Py_BEGIN_ALLOW_THREADS /* as daqp.solve: another thread may run meanwhile */
-    daqp_quadprog_fn(&res, &qp, &settings);
-    Py_END_ALLOW_THREADS
+    int iterations = 0;
+    int exitflag = daqp_core(D(&g), m, n, D(&up), D(&lo),
+                             w.held ? (const signed char *)w.view.buf : NULL, tol, D(&x),
+                             D(&lam), (signed char *)sg.view.buf, sense, &iterations);
     free(sense);
-    signed char *sv = (signed char *)sg.view.buf;
-    for (Py_ssize_t i = 0; i < m; i++) {
-        double v = D(&lam)[i];
-        sv[i] = (signed char)(v > 0.0 ? 1 : (v < 0.0 ? -1 : 0));
-    }
     release(&sg), release(&lam), release(&w), release(&lo), release(&g), release(&up);
     release(&x);
-    return Py_BuildValue("(ii)", res.exitflag, res.iter);
+    return Py_BuildValue("(ii)", exitflag, iterations);
 s7:
     release(&sg);
 s6:
@@ -1574,6 +1631,462 @@ s1:
     return NULL;
 }
 
+/* ---------------------------------------------------------------- Algorithm 1's loop ---
+ *
+ * Problem._solve's iterations without the governor, in one call: the QP rows of the new
+ * instants, DAQP, the plan's rows, its cost, the check, the next instants. The same kernels
+ * in the same order as the Python loop (mpc/problem.py), so the same plans bit for bit
+ * (tests/mpc/test_kernels.py); only the interpreter and numpy's per-call work between them go
+ * (~45 % of a two-iteration tick, docs/performance.md). Python keeps the rare paths: the
+ * refinement and the root finder of a row of lower degree are called back. */
+
+static int all_finite(const double *v, Py_ssize_t n) {
+    double acc = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) acc += v[i] * 0.0; /* NaN or ±inf make NaN */
+    return acc == 0.0;
+}
+
+/* Whether x satisfies, exactly, every row i < upto of lower ≤ G x ≤ upper whose sign is 0
+ * (the rows a relaxed QP left out; NaN fails). */
+static int rows_hold(const double *G, Py_ssize_t nf, const double *x, const double *lower,
+                     const double *upper, const signed char *signs, Py_ssize_t upto) {
+    for (Py_ssize_t i = 0; i < upto; i++) {
+        if (signs[i] != 0) continue;
+        double v = 0.0;
+        for (Py_ssize_t j = 0; j < nf; j++) v += G[i * nf + j] * x[j];
+        if (!(v >= lower[i] && v <= upper[i])) return 0;
+    }
+    return 1;
+}
+
+/* rows_hold(G (m, nf), x (nf,), lower, upper (m,), signs int8 (m,), upto) -> bool */
+static PyObject *k_rows_hold(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) return PyErr_Format(PyExc_TypeError, "rows_hold: 6 arguments");
+    Py_ssize_t upto = PyLong_AsSsize_t(args[5]);
+    if (upto == -1 && PyErr_Occurred()) return NULL;
+    Buf g, x, lo, hi, sg;
+    if (get(args[1], &x, 'd', -1, 0, "x") < 0) return NULL;
+    if (get(args[2], &lo, 'd', -1, 0, "lower") < 0) goto h1;
+    Py_ssize_t m = N(&lo);
+    if (get(args[0], &g, 'd', m * N(&x), 0, "G") < 0) goto h2;
+    if (get(args[3], &hi, 'd', m, 0, "upper") < 0) goto h3;
+    if (get(args[4], &sg, 'b', m, 0, "signs") < 0) goto h4;
+    if (upto < 0 || upto > m) {
+        PyErr_Format(PyExc_ValueError, "rows_hold: upto %zd outside [0, %zd]", upto, m);
+        release(&sg);
+        goto h4;
+    }
+    int holds = rows_hold(D(&g), N(&x), D(&x), D(&lo), D(&hi),
+                          (const signed char *)sg.view.buf, upto);
+    release(&sg), release(&hi), release(&g), release(&lo), release(&x);
+    return PyBool_FromLong(holds);
+h4:
+    release(&hi);
+h3:
+    release(&g);
+h2:
+    release(&lo);
+h1:
+    release(&x);
+    return NULL;
+}
+
+enum { LOOP_BOUNDS = 8 }; /* lower, upper, res_lower, res_upper, qp_lo, qp_hi, gov_lo, gov_hi */
+
+typedef struct {
+    PyObject_HEAD
+    Solver *solver;
+    Kernel *kernel;
+    PyObject *proven, *certificate, *rare, *clock;
+    Py_buffer base, times, signs, xi, coeffs, breakpoints; /* held for the object's life */
+    int held;
+    Py_ssize_t cap; /* instants */
+    double tol;
+    double *mem, *bounds, *G, *qlo, *qhi, *lam, *nw, *G2, *q2lo, *q2hi;
+    int *sense;
+    signed char *sg2;
+    Py_ssize_t *idx;
+    long relaxed, relaxed_held; /* relaxed QPs solved, and those whose solution was (9)'s */
+} Loop;
+
+static void Loop_clear(Loop *self) {
+    if (self->held) {
+        PyBuffer_Release(&self->base), PyBuffer_Release(&self->times);
+        PyBuffer_Release(&self->signs), PyBuffer_Release(&self->xi);
+        PyBuffer_Release(&self->coeffs), PyBuffer_Release(&self->breakpoints);
+        self->held = 0;
+    }
+    Py_CLEAR(self->solver);
+    Py_CLEAR(self->kernel);
+    Py_CLEAR(self->proven);
+    Py_CLEAR(self->certificate);
+    Py_CLEAR(self->rare);
+    Py_CLEAR(self->clock);
+    free(self->mem), free(self->sense), free(self->sg2), free(self->idx);
+    self->mem = NULL, self->sense = NULL, self->sg2 = NULL, self->idx = NULL;
+}
+
+static void Loop_dealloc(Loop *self) {
+    Loop_clear(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int hold(PyObject *obj, Py_buffer *view, Py_ssize_t n, Py_ssize_t itemsize,
+                const char *name) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyErr_Format(PyExc_TypeError, "Loop: %s must be a C-contiguous writable array", name);
+        return -1;
+    }
+    if (view->itemsize != itemsize || view->len != n * itemsize) {
+        PyErr_Format(PyExc_ValueError, "Loop: %s must hold %zd items of %zd bytes", name, n,
+                     itemsize);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* Loop(solver, kernel, base (nc, s), times (cap,), signs int8 (cap nc,), xi (nf,),
+ *      coeffs (nc, s), breakpoints (nc, s), bounds (8, nc), tolerance, proven, certificate,
+ *      rare, clock): the arrays are the Problem's, written in place by run(); bounds are the
+ * true, reserve, QP and governed QP bounds; certificate(False, found) makes a violation's
+ * Certificate; rare(code, found, reserve) -> (certificate, new or None) does the refinement
+ * (code 3) or numpy's check (code < 0) on coeffs; clock() is time.perf_counter_ns. */
+static int Loop_init(Loop *self, PyObject *args, PyObject *kw) {
+    PyObject *solver, *kernel, *base, *times, *signs, *xi, *coeffs, *bp, *bounds, *proven,
+        *certificate, *rare, *clock;
+    double tol;
+    if (!PyArg_ParseTuple(args, "O!O!OOOOOOOdOOOO", &SolverType, &solver, &KernelType, &kernel,
+                          &base, &times, &signs, &xi, &coeffs, &bp, &bounds, &tol, &proven,
+                          &certificate, &rare, &clock))
+        return -1;
+    Loop_clear(self);
+    Solver *S = (Solver *)solver;
+    if (((Kernel *)kernel)->s != S->s) {
+        PyErr_SetString(PyExc_ValueError, "Loop: kernel and solver basis sizes differ");
+        return -1;
+    }
+    Py_buffer tv;
+    if (PyObject_GetBuffer(times, &tv, PyBUF_C_CONTIGUOUS) < 0) return -1;
+    Py_ssize_t cap = tv.len / (tv.itemsize ? tv.itemsize : 1);
+    PyBuffer_Release(&tv);
+    Py_ssize_t nc = S->nc, rows = nc * S->s;
+    if (hold(base, &self->base, rows, 8, "base") < 0) return -1;
+    if (hold(times, &self->times, cap, 8, "times") < 0) goto b1;
+    if (hold(signs, &self->signs, cap * nc, 1, "signs") < 0) goto b2;
+    if (hold(xi, &self->xi, S->nf, 8, "xi") < 0) goto b3;
+    if (hold(coeffs, &self->coeffs, rows, 8, "coeffs") < 0) goto b4;
+    if (hold(bp, &self->breakpoints, rows, 8, "breakpoints") < 0) goto b5;
+    self->held = 1;
+    Py_ssize_t total = LOOP_BOUNDS * nc + 2 * cap * nc * S->nf + 5 * cap * nc + rows + 1;
+    self->mem = malloc(sizeof(double) * (size_t)total);
+    self->sense = malloc(sizeof(int) * (size_t)(cap * nc + 1));
+    self->sg2 = malloc((size_t)(cap * nc + 1));
+    self->idx = malloc(sizeof(Py_ssize_t) * (size_t)(cap * nc + 1));
+    if (!self->mem || !self->sense || !self->sg2 || !self->idx) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    double *q = self->mem;
+    self->bounds = q, q += LOOP_BOUNDS * nc;
+    self->G = q, q += cap * nc * S->nf;
+    self->qlo = q, q += cap * nc;
+    self->qhi = q, q += cap * nc;
+    self->lam = q, q += cap * nc;
+    self->G2 = q, q += cap * nc * S->nf;
+    self->q2lo = q, q += cap * nc;
+    self->q2hi = q, q += cap * nc;
+    self->nw = q;
+    if (copy_in(bounds, self->bounds, LOOP_BOUNDS * nc, "bounds") < 0) return -1;
+    self->cap = cap, self->tol = tol;
+    Py_INCREF(solver), Py_INCREF(kernel), Py_INCREF(proven), Py_INCREF(certificate);
+    Py_INCREF(rare), Py_INCREF(clock);
+    self->solver = S, self->kernel = (Kernel *)kernel, self->proven = proven;
+    self->certificate = certificate, self->rare = rare, self->clock = clock;
+    return 0;
+b5:
+    PyBuffer_Release(&self->coeffs);
+b4:
+    PyBuffer_Release(&self->xi);
+b3:
+    PyBuffer_Release(&self->signs);
+b2:
+    PyBuffer_Release(&self->times);
+b1:
+    PyBuffer_Release(&self->base);
+    return -1;
+}
+
+/* run(x (n,), times (N0,), warm int8 (≥ min(N0, n_max) nc,) | None, max_iterations, n_max,
+ *     deadline_ns | None, reserve) -> (status, converged, iterations, N, history, certificate)
+ * status 0 certified, 1 uncertified, 2 time budget, 3 infeasible, 4 solver error (then
+ * certificate is None); the instants are times[:N], their signs signs[:N nc], the plan's
+ * free unknowns xi and rows coeffs. The caller has filled base (Solver.base_hull, x's
+ * unconstrained rows, not all proven). */
+static PyObject *Loop_run(Loop *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) return PyErr_Format(PyExc_TypeError, "run: 7 arguments");
+    if (!self->held || !daqp_quadprog_fn)
+        return PyErr_Format(PyExc_RuntimeError, "run: not initialised or DAQP not bound");
+    Solver *S = self->solver;
+    const Py_ssize_t nc = S->nc, nf = S->nf, rows = nc * S->s;
+    long max_iterations = PyLong_AsLong(args[3]);
+    Py_ssize_t n_max = PyLong_AsSsize_t(args[4]);
+    int has_deadline = args[5] != Py_None;
+    long long deadline = has_deadline ? PyLong_AsLongLong(args[5]) : 0;
+    int reserve = PyObject_IsTrue(args[6]);
+    if (PyErr_Occurred() || reserve < 0) return NULL;
+    if (n_max < 0 || n_max > self->cap)
+        return PyErr_Format(PyExc_ValueError, "run: n_max %zd outside [0, %zd]", n_max,
+                            self->cap);
+    Buf x, tin, warm;
+    warm.held = 0;
+    if (get(args[0], &x, 'd', S->n, 0, "x") < 0) return NULL;
+    if (get(args[1], &tin, 'd', -1, 0, "times") < 0) {
+        release(&x);
+        return NULL;
+    }
+    Py_ssize_t n_t = N(&tin) < n_max ? N(&tin) : n_max;
+    if (args[2] != Py_None && get(args[2], &warm, 'b', -1, 0, "warm") < 0) goto fail_args;
+    if (warm.held && N(&warm) < n_t * nc) {
+        PyErr_Format(PyExc_ValueError, "run: warm has %zd signs for %zd rows", N(&warm),
+                     n_t * nc);
+        goto fail_args;
+    }
+    double *T = (double *)self->times.buf, *xi = (double *)self->xi.buf;
+    double *coeffs = (double *)self->coeffs.buf, *bp = (double *)self->breakpoints.buf;
+    const double *base = (const double *)self->base.buf, *xv = D(&x);
+    signed char *sg = (signed char *)self->signs.buf;
+    const double *bd = self->bounds;
+    const double *lo = bd + (reserve ? 2 : 0) * nc, *hi = bd + (reserve ? 3 : 1) * nc;
+    const double *qlo_b = bd + (reserve ? 6 : 4) * nc, *qhi_b = bd + (reserve ? 7 : 5) * nc;
+    double *nw = self->nw;
+    memcpy(T, D(&tin), sizeof(double) * (size_t)n_t);
+    for (Py_ssize_t i = 0; i < n_t * nc; i++)
+        sg[i] = warm.held ? ((const signed char *)warm.view.buf)[i] : 0;
+    release(&warm), release(&tin);
+
+    PyObject *history = PyList_New(0), *certificate = NULL;
+    if (!history) goto fail_x;
+    int status = 1, converged = 0;
+    long iterations = 0;
+    Py_ssize_t rebuilt = 0; /* instants whose rows are built (the rest are appended) */
+    Py_ssize_t relax_from = 0; /* rows of the last QP, when this one only adds rows */
+    for (;;) {
+        iterations++;
+        int origin_feasible = rows_plain(S, T + rebuilt, n_t - rebuilt, base, qlo_b, qhi_b,
+                                         self->G + rebuilt * nc * nf, self->qlo + rebuilt * nc,
+                                         self->qhi + rebuilt * nc);
+        if (rebuilt) origin_feasible = 0; /* only read on the first iteration */
+        rebuilt = n_t;
+        const Py_ssize_t m = n_t * nc;
+        if (iterations == 1 && origin_feasible) {
+            /* the unconstrained minimiser is feasible: it solves (9) exactly */
+            for (Py_ssize_t j = 0; j < nf; j++) xi[j] = 0.0;
+            for (Py_ssize_t i = 0; i < m; i++) sg[i] = 0;
+            memcpy(coeffs, base, sizeof(double) * (size_t)rows);
+        } else {
+            int qp_iterations = 0, exitflag = 0, solved = 0;
+            if (relax_from > 0) {
+                /* (9) on the last QP's active rows and the new instants' rows only: a
+                 * relaxation, whose optimum is (9)'s when it holds every row left out. */
+                const double *G = self->G, *ql = self->qlo, *qh = self->qhi;
+                Py_ssize_t k = 0;
+                for (Py_ssize_t i = 0; i < m; i++) {
+                    if (i < relax_from && sg[i] == 0) continue;
+                    self->idx[k] = i;
+                    memcpy(self->G2 + k * nf, G + i * nf, sizeof(double) * (size_t)nf);
+                    self->q2lo[k] = ql[i], self->q2hi[k] = qh[i], self->sg2[k] = sg[i];
+                    k++;
+                }
+                if (k < m) { /* else nothing is left out: the QP itself */
+                    self->relaxed++;
+                    exitflag = daqp_core(self->G2, k, nf, self->q2hi, self->q2lo, self->sg2,
+                                         self->tol, xi, self->lam, self->sg2, self->sense,
+                                         &qp_iterations);
+                    if (exitflag >= 1 && all_finite(xi, nf) &&
+                        rows_hold(G, nf, xi, ql, qh, sg, relax_from)) {
+                        for (Py_ssize_t j = 0; j < k; j++) sg[self->idx[j]] = self->sg2[j];
+                        self->relaxed_held++;
+                        solved = 1;
+                    }
+                }
+            }
+            if (!solved)
+                exitflag = daqp_core(self->G, m, nf, self->qhi, self->qlo, sg, self->tol, xi,
+                                     self->lam, sg, self->sense, &qp_iterations);
+            if (exitflag < 1) {
+                status = exitflag == -1 ? 3 : 4;
+                break;
+            }
+            if (!all_finite(xi, nf)) {
+                status = 4;
+                break;
+            }
+            combine(S->KNt, xi, nf, rows, coeffs, 0);
+            for (Py_ssize_t i = 0; i < rows; i++) coeffs[i] = base[i] + coeffs[i];
+        }
+        { /* the cost, as Solver.cost */
+            const int n = S->n;
+            double total = 0.0, ss = 0.0;
+            for (int i = 0; i < n; i++) {
+                double a = 0.0;
+                for (int j = 0; j < n; j++) a += S->P[i * n + j] * xv[j];
+                total += xv[i] * a;
+            }
+            for (Py_ssize_t j = 0; j < nf; j++) ss += xi[j] * xi[j];
+            double cost = 0.5 * total;
+            cost = cost + 0.5 * ss;
+            PyObject *value = PyFloat_FromDouble(cost);
+            if (!value || PyList_Append(history, value) < 0) {
+                Py_XDECREF(value);
+                goto fail;
+            }
+            Py_DECREF(value);
+        }
+        PyObject *checked = check_core(self->kernel, coeffs, nc, lo, hi, qlo_b, qhi_b, nw, bp);
+        if (!checked) goto fail;
+        int code = (int)PyLong_AsLong(PyTuple_GET_ITEM(checked, 0));
+        Py_ssize_t n_new = PyLong_AsSsize_t(PyTuple_GET_ITEM(checked, 1));
+        PyObject *found = PyTuple_GET_ITEM(checked, 2), *verdict = NULL;
+        if (code == 0 || code == 2) {
+            verdict = self->proven;
+            Py_INCREF(verdict);
+            if (code == 0) n_new = 0;
+        } else if (code == 1) {
+            verdict = PyObject_CallFunctionObjArgs(self->certificate, Py_False, found, NULL);
+        } else { /* 3: the refinement; < 0: numpy's check of a row of lower degree */
+            PyObject *pair = PyObject_CallFunction(self->rare, "iOi", code, found, reserve);
+            if (pair && (!PyTuple_Check(pair) || PyTuple_GET_SIZE(pair) != 2)) {
+                PyErr_SetString(PyExc_TypeError, "run: rare() must return a pair");
+                Py_CLEAR(pair);
+            }
+            if (pair) {
+                verdict = PyTuple_GET_ITEM(pair, 0);
+                Py_INCREF(verdict);
+                PyObject *more = PyTuple_GET_ITEM(pair, 1);
+                if (code < 0) { /* numpy's candidates replace the compiled ones */
+                    Buf b;
+                    if (get(more, &b, 'd', -1, 0, "new") < 0 || N(&b) > rows) {
+                        if (b.held) {
+                            release(&b);
+                            PyErr_SetString(PyExc_ValueError, "run: too many new instants");
+                        }
+                        Py_CLEAR(verdict);
+                    } else {
+                        n_new = N(&b);
+                        memcpy(nw, D(&b), sizeof(double) * (size_t)n_new);
+                        release(&b);
+                    }
+                }
+                Py_DECREF(pair);
+            }
+        }
+        Py_DECREF(checked);
+        if (!verdict) goto fail;
+        Py_XSETREF(certificate, verdict);
+        PyObject *satisfied = PyObject_GetAttrString(verdict, "satisfied");
+        if (!satisfied) goto fail;
+        int proven = satisfied == Py_True;
+        Py_DECREF(satisfied);
+        if (proven) {
+            status = 0, converged = 1;
+            break;
+        }
+        if (n_new == 0) { /* within the backed-off bounds, yet not proven by Bézier */
+            status = 1, converged = 1;
+            break;
+        }
+        if (iterations >= max_iterations) {
+            status = 1;
+            break;
+        }
+        if (has_deadline) {
+            PyObject *now = PyObject_CallNoArgs(self->clock);
+            if (!now) goto fail;
+            long long ns = PyLong_AsLongLong(now);
+            Py_DECREF(now);
+            if (ns == -1 && PyErr_Occurred()) goto fail;
+            if (ns >= deadline) {
+                status = 2;
+                break;
+            }
+        }
+        if (n_t) { /* k_distinct: the new instants more than 1e-9 s from every sampled one */
+            Py_ssize_t kept = 0;
+            for (Py_ssize_t i = 0; i < n_new; i++) {
+                double v = nw[i], gap = INFINITY;
+                for (Py_ssize_t j = 0; j < n_t; j++) gap = fmin(gap, fabs(v - T[j]));
+                if (gap > 1e-9) nw[kept++] = v;
+            }
+            n_new = kept;
+        }
+        if (n_new == 0) {
+            status = 1;
+            break;
+        }
+        if (n_t + n_new > n_max) { /* drop the inactive instants; the rows are built anew */
+            Py_ssize_t kept = 0;
+            for (Py_ssize_t k = 0; k < n_t; k++) {
+                int any = 0;
+                for (Py_ssize_t r = 0; r < nc; r++) any |= sg[k * nc + r] != 0;
+                if (!any) continue;
+                T[kept] = T[k];
+                memmove(sg + kept * nc, sg + k * nc, (size_t)nc);
+                kept++;
+            }
+            n_t = kept;
+            if (n_new > n_max - n_t) n_new = n_max - n_t > 0 ? n_max - n_t : 0;
+            rebuilt = 0;
+            if (n_new == 0) { /* every instant active at N_max: the same QP again */
+                status = 1;
+                break;
+            }
+        }
+        /* new instants go last, so the active set carries over as the next warm start */
+        relax_from = rebuilt ? n_t * nc : 0;
+        for (Py_ssize_t i = 0; i < n_new; i++) T[n_t + i] = nw[i];
+        for (Py_ssize_t i = n_t * nc; i < (n_t + n_new) * nc; i++) sg[i] = 0;
+        n_t += n_new;
+    }
+    release(&x);
+    if (status >= 3) Py_CLEAR(certificate);
+    PyObject *out = Py_BuildValue("(iilnNO)", status, converged, iterations, n_t, history,
+                                  certificate ? certificate : Py_None);
+    Py_XDECREF(certificate);
+    return out;
+fail:
+    Py_XDECREF(certificate);
+    Py_DECREF(history);
+fail_x:
+    release(&x);
+    return NULL;
+fail_args:
+    release(&warm), release(&tin), release(&x);
+    return NULL;
+}
+
+static PyObject *Loop_counts(Loop *self, PyObject *unused) {
+    return Py_BuildValue("(ll)", self->relaxed, self->relaxed_held);
+}
+
+static PyMethodDef Loop_methods[] = {
+    {"run", (PyCFunction)(void (*)(void))Loop_run, METH_FASTCALL,
+     "Algorithm 1's iterations without the governor"},
+    {"counts", (PyCFunction)Loop_counts, METH_NOARGS,
+     "(relaxed QPs solved, those whose solution held every row left out)"},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject LoopType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "mpc._kernels.Loop",
+    .tp_basicsize = sizeof(Loop),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Algorithm 1's loop over a Problem's buffers (built by mpc.Problem)",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Loop_init,
+    .tp_dealloc = (destructor)Loop_dealloc,
+    .tp_methods = Loop_methods,
+};
+
 static PyMethodDef module_methods[] = {
     {"daqp_bind", (PyCFunction)(void (*)(void))k_daqp_bind, METH_FASTCALL,
      "find DAQP's C entry in its loaded extension"},
@@ -1587,6 +2100,8 @@ static PyMethodDef module_methods[] = {
     {"qp_signs", (PyCFunction)(void (*)(void))k_qp_signs, METH_FASTCALL, "multipliers' signs"},
     {"daqp_sense", (PyCFunction)(void (*)(void))k_daqp_sense, METH_FASTCALL,
      "warm signs as DAQP's sense flags"},
+    {"rows_hold", (PyCFunction)(void (*)(void))k_rows_hold, METH_FASTCALL,
+     "the rows a relaxed QP left out hold"},
     {"distinct", (PyCFunction)(void (*)(void))k_distinct, METH_FASTCALL,
      "the new instants not yet sampled"},
     {"deviation", (PyCFunction)(void (*)(void))k_deviation, METH_FASTCALL, "frame (x − ref)"},
@@ -1597,7 +2112,9 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "mpc._kernels",
                                     module_methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__kernels(void) {
-    if (PyType_Ready(&KernelType) < 0 || PyType_Ready(&SolverType) < 0) return NULL;
+    if (PyType_Ready(&KernelType) < 0 || PyType_Ready(&SolverType) < 0 ||
+        PyType_Ready(&LoopType) < 0)
+        return NULL;
     PyObject *m = PyModule_Create(&module);
     if (!m) return NULL;
     Py_INCREF(&KernelType);
@@ -1609,6 +2126,12 @@ PyMODINIT_FUNC PyInit__kernels(void) {
     Py_INCREF(&SolverType);
     if (PyModule_AddObject(m, "Solver", (PyObject *)&SolverType) < 0) {
         Py_DECREF(&SolverType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&LoopType);
+    if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0) {
+        Py_DECREF(&LoopType);
         Py_DECREF(m);
         return NULL;
     }

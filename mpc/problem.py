@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -39,7 +41,7 @@ from scipy.linalg import block_diag, cho_factor, cho_solve, null_space, solve_tr
 from . import _native
 from .basis import LaguerreBasis
 from .certificate import Certificate, CertificateKernel, _candidates
-from .qp import INFINITY, QPBackend, make_backend
+from .qp import INFINITY, QPBackend, QPResult, make_backend
 from .solution import Solution, Status
 
 FloatArray = NDArray[np.float64]
@@ -48,6 +50,14 @@ logger = logging.getLogger(__name__)
 __all__ = ["Problem", "ProblemError", "Solution", "Status"]
 
 _PROVEN = Certificate(True)
+# mpc._kernels.Loop.run's status codes.
+_LOOP_STATUS = (
+    Status.CERTIFIED,
+    Status.UNCERTIFIED,
+    Status.TIME_BUDGET,
+    Status.INFEASIBLE,
+    Status.SOLVER_ERROR,
+)
 _NO_TIMES = np.empty(0)
 _NO_SIGNS = np.empty((0, 0), dtype=np.int8)
 
@@ -64,6 +74,33 @@ class _Governor:
     per_unit: FloatArray
     box_lower: float
     box_upper: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Loop:
+    """The compiled loop (``mpc._kernels.Loop``) and the arrays it writes: the instants and
+    their signs (first ``n`` of each after a run), the plan's free unknowns."""
+
+    compiled: Any
+    capacity: int
+    times: FloatArray
+    signs: NDArray[np.int8]
+    xi: FloatArray
+
+
+def _loop_takes(
+    warm_signs: NDArray[np.int8] | None, times: FloatArray, n_max: int, n_c: int
+) -> bool:
+    """Whether the compiled loop takes these warm signs: none, or ``(≥ the instants it
+    keeps, n_c)`` C-contiguous (the Python loop handles, and reports, anything else)."""
+    if warm_signs is None:
+        return True
+    return (
+        warm_signs.ndim == 2
+        and warm_signs.shape[1] == n_c
+        and warm_signs.shape[0] >= min(times.size, n_max)
+        and warm_signs.flags.c_contiguous
+    )
 
 
 class ProblemError(ValueError):
@@ -304,8 +341,72 @@ class Problem:
                 s,
                 self.n_free,
             )
+        self._loop: _Loop | None = None
+        """Algorithm 1's ungoverned loop in C (:meth:`_loop_for`), built on first use."""
+        self.compiled_loop = (
+            self._solver is not None
+            and self._compiled is not None
+            and bool(getattr(self.backend, "_direct", None))
+        )
+        """Whether ungoverned solves run Algorithm 1's loop compiled (``mpc._kernels.Loop``:
+        compiled kernels and DAQP called directly); the same plans as the Python loop, which
+        runs otherwise and for the governor (set it False to compare them)."""
 
     # -- helpers ----------------------------------------------------------------------------
+
+    def _loop_for(self, n_max: int) -> _Loop:
+        """The compiled loop with room for ``n_max`` instants (its buffers are this problem's;
+        a larger ``n_max`` than before builds it anew)."""
+        loop = self._loop
+        if loop is not None and loop.capacity >= n_max:
+            return loop
+        assert self._native is not None and self._solver is not None
+        cap = max(n_max, 135 if loop is None else 2 * loop.capacity)
+        n_c, s = self.n_constraints, self.basis.size
+        times, signs = np.empty(cap), np.zeros(cap * n_c, dtype=np.int8)
+        xi, coeffs, breakpoints = np.empty(self.n_free), np.empty((n_c, s)), np.empty((n_c, s))
+        bounds = np.ascontiguousarray(
+            [self.lower, self.upper, self._res_lower, self._res_upper, self._qp_lower,
+             self._qp_upper, self._gov_lower, self._gov_upper],
+            dtype=np.float64,
+        )  # fmt: skip
+
+        # The loop's call-back holds the problem weakly: the C object is not seen by the
+        # garbage collector, so a strong reference would keep every Problem alive.
+        problem = weakref.ref(self)
+
+        def rare(code: int, found: tuple[int, ...], reserve: bool) -> tuple[Certificate, object]:
+            owner = problem()
+            if owner is None:  # pragma: no cover - the problem runs the loop it owns
+                raise ReferenceError("the Problem of this loop is gone")
+            return owner._loop_rare(code, found, reserve, coeffs, breakpoints)
+
+        compiled = self._native.Loop(
+            self._solver, self._compiled, self._base, times, signs, xi, coeffs, breakpoints,
+            bounds, self.qp_tolerance, _PROVEN, Certificate, rare, time.perf_counter_ns,
+        )  # fmt: skip
+        self._loop = loop = _Loop(compiled, cap, times, signs, xi)
+        return loop
+
+    def _loop_rare(
+        self,
+        code: int,
+        found: tuple[int, ...],
+        reserve: bool,
+        coeffs: FloatArray,
+        breakpoints: FloatArray,
+    ) -> tuple[Certificate, FloatArray | None]:
+        """The checks the compiled loop leaves to Python, on the plan's rows ``coeffs``: the
+        refinement of rows ``found`` (``code`` 3: :meth:`_check`'s, new instants unchanged),
+        or numpy's whole check (``code`` < 0: a row of lower degree; its new instants)."""
+        lower, upper = (self._res_lower, self._res_upper) if reserve else (self.lower, self.upper)
+        if code == 3:
+            rows = np.array(found, dtype=np.intp)
+            return self.kernel.refine(coeffs, lower, upper, rows, breakpoints), None
+        qp_lower, qp_upper = (
+            (self._gov_lower, self._gov_upper) if reserve else (self._qp_lower, self._qp_upper)
+        )
+        return self._check_py(coeffs, lower, upper, qp_lower, qp_upper)
 
     def unconstrained_cost(self, x0: ArrayLike) -> float:
         """``½ x0ᵀ P_s x0``: the optimum of (6) without (6c)."""
@@ -583,6 +684,10 @@ class Problem:
                 start_ns,
                 kappa,
             )
+        if gov is None and self.compiled_loop and _loop_takes(warm_signs, times, n_max, n_c):
+            return self._run_loop(
+                x_eff, times, warm_signs, max_iterations, n_max, deadline_ns, reserve, start_ns
+            )
         if warm_signs is None:
             signs = np.zeros(times.size * n_c, dtype=np.int8)
         else:
@@ -596,6 +701,7 @@ class Problem:
         x_now = x_eff
         n_rows = 0  # the QP's rows so far (its instants' rows, then the box row, governing)
         appended: FloatArray | None = None  # instants added since the rows were built
+        relax_from = 0  # the last QP's instants' rows, when this one only adds rows
         box = 0 if gov is None else 1
         while True:
             iterations += 1
@@ -605,8 +711,10 @@ class Problem:
             if appended is None:
                 G, qlo, qhi, feasible = self._sampled_rows(times, base, gov, reserve, 0)
                 origin_feasible = feasible
+                relax_from = 0
             else:
-                G, qlo, qhi, _ = self._sampled_rows(appended, base, gov, reserve, n_rows - box)
+                relax_from = n_rows - box
+                G, qlo, qhi, _ = self._sampled_rows(appended, base, gov, reserve, relax_from)
                 origin_feasible = False  # only read on the first iteration
             n_rows, appended = G.shape[0], None
             if iterations == 1 and origin_feasible:
@@ -617,7 +725,13 @@ class Problem:
                 x_now = x_eff
             else:
                 warm = signs if gov is None else np.concatenate([signs, box_sign])
-                result = backend.solve(G, qlo, qhi, warm)
+                result = None
+                if relax_from and gov is None:
+                    # (Not while governing: κ moves the whole plan, and the rows active before
+                    # are too often not those active now; the bench's goto lost by it.)
+                    result = self._relaxed(backend, G, qlo, qhi, warm, relax_from)
+                if result is None:
+                    result = backend.solve(G, qlo, qhi, warm)
                 if result.x is None:
                     status = (
                         Status.INFEASIBLE if result.status == "infeasible" else Status.SOLVER_ERROR
@@ -699,6 +813,83 @@ class Problem:
             certificate,
             start_ns,
             kappa,
+        )
+
+    def _relaxed(
+        self,
+        backend: QPBackend,
+        G: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+        warm: NDArray[np.int8],
+        upto: int,
+    ) -> QPResult | None:
+        """QP (9) of a later iteration solved on fewer rows, or None.
+
+        Its rows are the earlier instants' (the first ``upto``), unchanged, and the new
+        instants' after them. The rows active in the last QP (``warm`` ≠ 0) and the new ones
+        make a relaxation of (9); its optimum is (9)'s own when it satisfies, exactly, every
+        row left out (a relaxation's optimum that is feasible is optimal, and (9)'s optimum
+        is unique). The backend then sees a third to a half of the rows (docs/algorithm.md
+        §5). None: nothing to leave out, or a row left out is not satisfied (solve (9) whole).
+        """
+        keep = np.ones(G.shape[0], dtype=bool)
+        keep[:upto] = warm[:upto] != 0
+        if keep.all():
+            return None
+        rows = np.flatnonzero(keep)
+        result = backend.solve(np.ascontiguousarray(G[rows]), lower[rows], upper[rows], warm[rows])
+        x = result.x
+        k = self._native
+        if x is None:
+            return None
+        if k is not None:
+            holds = k.finite(x) and k.rows_hold(G, x, lower, upper, warm, upto)
+        else:
+            left = np.flatnonzero(~keep)
+            value = G[left] @ x
+            inside = (value >= lower[left]) & (value <= upper[left])
+            holds = bool(np.isfinite(x).all() and inside.all())
+        if not holds:
+            return None
+        signs = np.zeros(G.shape[0], dtype=np.int8)
+        signs[rows] = result.signs
+        duals = np.zeros(G.shape[0])
+        duals[rows] = result.duals
+        return QPResult(x, duals, signs, result.status, result.iterations)
+
+    def _run_loop(
+        self,
+        x: FloatArray,
+        times: FloatArray,
+        warm_signs: NDArray[np.int8] | None,
+        max_iterations: int,
+        n_max: int,
+        deadline_ns: int | None,
+        reserve: bool,
+        start_ns: int,
+    ) -> Solution:
+        """:meth:`_solve`'s loop compiled (no governor; ``base`` holds ``x``'s rows)."""
+        loop = self._loop_for(n_max)
+        if not times.flags.c_contiguous:
+            times = np.ascontiguousarray(times)
+        code, converged, iterations, n_times, history, certificate = loop.compiled.run(
+            x, times, warm_signs, max_iterations, n_max, deadline_ns, reserve
+        )
+        status = _LOOP_STATUS[code]
+        if code >= 3:
+            return self._failed(status, iterations, loop.times[:n_times].copy(), history, start_ns)
+        return self._solution(
+            status,
+            bool(converged),
+            x,
+            loop.xi,
+            iterations,
+            loop.times[:n_times],
+            loop.signs[: n_times * self.n_constraints],
+            history,
+            certificate,
+            start_ns,
         )
 
     def _solution(

@@ -22,7 +22,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from configs.vehicle import load_model
-from mpc import Controller, ControllerConfig, LaguerreBasis, Problem
+from mpc import Controller, ControllerConfig, LaguerreBasis, Problem, Status
 from mpc import _native as kernels
 from mpc.certificate import CertificateKernel, _candidates, exact_extrema
 from mpc.models.flying_platform import FlyingPlatform
@@ -290,6 +290,111 @@ def test_daqp_called_directly_is_daqp_solve_bit_for_bit() -> None:
     b = wrapped.solve(empty, np.zeros(0), np.zeros(0), None)
     assert a.status == b.status == "optimal" and a.x is not None and b.x is not None
     assert a.x.tobytes() == b.x.tobytes() and a.duals.size == 0
+
+
+def _same_solution(a: object, b: object) -> None:
+    """Two Solutions equal to the last bit (floats compared as bytes: NaN, −0)."""
+    for name in ("status", "certified", "converged", "iterations", "fraction"):
+        assert getattr(a, name) == getattr(b, name), name
+    for name in ("coefficients", "sample_times", "active_times", "active_signs"):
+        u, v = getattr(a, name), getattr(b, name)
+        assert u.shape == v.shape and u.tobytes() == v.tobytes(), name
+    assert np.array(a.cost_history).tobytes() == np.array(b.cost_history).tobytes()
+    assert np.float64(a.cost).tobytes() == np.float64(b.cost).tobytes()
+    assert a.certificate == b.certificate
+
+
+@compiled
+@pytest.mark.parametrize("vehicle", ["flying_platform", "x500"])
+def test_the_compiled_loop_is_the_python_loop_bit_for_bit(vehicle: str) -> None:
+    """Algorithm 1's ungoverned iterations in C (mpc._kernels.Loop) against the Python loop
+    on the same compiled kernels: every field of every Solution to the last bit, from cold
+    and warm starts, with the reserve's bounds, a small N_max (inactive instants dropped),
+    1 to 4 iterations and a deadline already passed; then as a controller's solves."""
+    model = (
+        FlyingPlatform()
+        if vehicle == "flying_platform"
+        else load_model(ROOT / "configs" / "x500.toml")
+    )
+    compiled_loop, python_loop = _pair(model)[0], _pair(model)[0]
+    if not compiled_loop.compiled_loop:
+        pytest.skip("DAQP is not called directly here: the compiled loop is not used")
+    python_loop.compiled_loop = False
+    n_c = compiled_loop.n_constraints
+    rng = np.random.default_rng(17)
+    seen: set[tuple[str, int]] = set()
+    dropped = 0
+    for k in range(160):
+        x = rng.normal(size=compiled_loop.n_states) * (0.05, 0.2, 0.4, 0.8)[k % 4]
+        times = warm = None
+        if k % 3:
+            times = np.concatenate([compiled_loop._initial_times, rng.uniform(0.0, 3.0, k % 7)])
+            warm = rng.choice(np.array([-1, 0, 0, 0, 1], np.int8), size=(times.size, n_c))
+        n_max = (135, 12, times.size + 2 if times is not None else 9)[k % 3]
+        kwargs = dict(
+            sample_times=times,
+            warm_signs=warm,
+            max_iterations=1 + k % 4,
+            n_max=n_max,
+            reserve=k % 5 == 0,
+            deadline_ns=0 if k % 8 == 2 else None,
+        )
+        a = compiled_loop.solve(x, **kwargs)  # type: ignore[arg-type]
+        b = python_loop.solve(x, **kwargs)  # type: ignore[arg-type]
+        _same_solution(a, b)
+        seen.add((a.status.value, a.iterations))
+        dropped += int(a.sample_times.size == n_max and a.iterations > 1)
+    statuses = {status for status, _ in seen}
+    assert {"certified", "time_budget"} <= statuses
+    assert {iterations for _, iterations in seen} >= {1, 2, 3}
+    assert dropped > 0
+    cfg = ControllerConfig()
+    a_ctl, b_ctl = (
+        Controller(problem, trim_input=model.trim_input(), period_s=cfg.period_s)
+        for problem in (compiled_loop, python_loop)
+    )
+    A, B = model.linearize()
+    x = np.zeros(compiled_loop.n_states)
+    target = np.zeros(compiled_loop.n_states)
+    for tick in range(200):
+        target[0] = 1.0 if 20 <= tick < 120 else 0.0
+        ua, sa = a_ctl.step(x, target)
+        ub, sb = b_ctl.step(x, target)
+        assert ua.tobytes() == ub.tobytes(), tick
+        _same_solution(sa, sb)
+        x = x + 0.01 * (A @ x + B @ (ua - a_ctl.trim_input))
+
+
+@compiled
+def test_a_problem_that_ran_the_compiled_loop_is_freed() -> None:
+    """The loop (a C object the collector does not see) holds its problem weakly."""
+    import gc
+    import weakref
+
+    problem = _pair(FlyingPlatform())[0]
+    x = np.zeros(problem.n_states)
+    x[0] = 1.0
+    assert problem.solve(x).iterations >= 1 and problem._loop is not None
+    gone = weakref.ref(problem)
+    del problem
+    gc.collect()
+    assert gone() is None
+
+
+@compiled
+def test_the_compiled_loop_reports_an_infeasible_qp() -> None:
+    """DAQP's infeasibility comes out of the compiled loop as the Python loop's: the status,
+    the iterations, the instants and the cost history so far."""
+    compiled_loop, python_loop = _pair(FlyingPlatform())[0], _pair(FlyingPlatform())[0]
+    if not compiled_loop.compiled_loop:
+        pytest.skip("DAQP is not called directly here: the compiled loop is not used")
+    python_loop.compiled_loop = False
+    # A state far outside what the inputs can hold: the sampled QP has no solution.
+    x = np.zeros(compiled_loop.n_states)
+    x[6:9] = 400.0
+    a, b = compiled_loop.solve(x), python_loop.solve(x)
+    assert a.status is Status.INFEASIBLE and not a.ok
+    _same_solution(a, b)
 
 
 @compiled

@@ -268,7 +268,64 @@ def test_a_non_finite_qp_solution_is_a_solver_error(
         )
 
     monkeypatch.setattr(platform.backend, "solve", broken)
+    monkeypatch.setattr(platform, "compiled_loop", False)  # the loop that calls the backend
     x0 = np.zeros(12)
     x0[0] = 1.0
     sol = platform.solve(x0)
     assert sol.status is Status.SOLVER_ERROR and not sol.ok
+
+
+@pytest.mark.parametrize("compiled_loop", [True, False])
+def test_later_qps_on_fewer_rows_give_the_plans_of_the_whole_qp(
+    compiled_loop: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A later iteration's QP is solved first on the last QP's active rows and the new
+    instants' (Problem._relaxed; the compiled loop does the same in C); its solution is kept
+    only when it holds every row left out. Five set-point shifts flown twice, that way and
+    with the whole QP every time: the same iterations, statuses and inputs (to 1e-9 N), and
+    the relaxed QPs were solved and kept."""
+    from scipy.linalg import expm
+
+    from mpc import Controller, ControllerConfig
+
+    model = FlyingPlatform()
+    relaxed, whole = (Controller.for_model(model, ControllerConfig()) for _ in range(2))
+    if compiled_loop and not relaxed.problem.compiled_loop:
+        pytest.skip("no compiled loop here (compiled kernels and DAQP called directly)")
+    relaxed.problem.compiled_loop = compiled_loop
+    whole.problem.compiled_loop = False
+    monkeypatch.setattr(whole.problem, "_relaxed", lambda *args: None)
+    kept = []
+    if not compiled_loop:
+        original = relaxed.problem._relaxed
+
+        def counted(*args: object) -> object:
+            result = original(*args)  # type: ignore[arg-type]
+            kept.append(result is not None)
+            return result
+
+        monkeypatch.setattr(relaxed.problem, "_relaxed", counted)
+    A, B = model.linearize()
+    n, m = B.shape
+    zoh = expm(np.block([[A, B], [np.zeros((m, n + m))]]) * 0.01)
+    Ad, Bd = zoh[:n, :n], zoh[:n, n:]
+    worst = 0.0
+    two = 0
+    for shift in (0.5, 1.0, 1.5, -1.0, 2.0):
+        x, reference = np.zeros(n), np.zeros(n)
+        for tick in range(150):
+            reference[0] = shift if 20 <= tick < 50 else 0.0
+            ua, sa = relaxed.step(x, reference)
+            ub, sb = whole.step(x, reference)
+            assert (sa.status, sa.iterations) == (sb.status, sb.iterations), (shift, tick)
+            worst = max(worst, float(np.abs(ua - ub).max()))
+            two += sa.iterations >= 2
+            x = Ad @ x + Bd @ (ua - relaxed.trim_input)
+    assert worst <= 1e-9 and two > 10
+    if compiled_loop:
+        loop = relaxed.problem._loop
+        assert loop is not None
+        tried, held = loop.compiled.counts()
+    else:
+        tried, held = len(kept), sum(kept)
+    assert tried >= 10 and held >= tried // 2
