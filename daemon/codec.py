@@ -27,7 +27,9 @@ pymavlink's ``pack`` gives.
 
 from __future__ import annotations
 
+import array
 import logging
+import os
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +38,13 @@ from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.generator import mavcrc
 
 from daemon.signing import Signing, Verdict
+
+try:  # the compiled framing of raw frames (daemon/_framing.c; setup.py, optional)
+    from daemon import _framing  # type: ignore[attr-defined]
+except ImportError:  # no C compiler at install: the Python loop does it all
+    _framing = None
+if os.environ.get("IHMPC_KERNELS", "").strip().lower() == "python":
+    _framing = None  # as mpc._native: everything in Python
 
 logger = logging.getLogger(__name__)
 
@@ -156,7 +165,7 @@ class FrameTemplate:
     """
 
     __slots__ = ("_buf", "_codec", "_count", "_crc_extra", "_frames_at", "_header", "_pack",
-                 "_payload", "_size")  # fmt: skip
+                 "_payload", "_size", "_view")  # fmt: skip
 
     def __init__(self, codec: MavlinkCodec, message: Any, count: int = 1) -> None:
         if count < 1:
@@ -179,7 +188,7 @@ class FrameTemplate:
         step = _HEADER_V2 + size + _CRC_LEN
         # What each frame's CRC covers: the header after STX, the payload, and CRC_EXTRA, put
         # for the computation where the CRC goes (the buffer never changes size).
-        view = memoryview(self._buf)
+        self._view = view = memoryview(self._buf)
         # Per frame: that view, where its sequence number goes, where its CRC goes.
         self._frames_at = tuple(
             (view[k * step + 1 : (k + 1) * step - 1], k * step + 4, (k + 1) * step - 2)
@@ -192,18 +201,24 @@ class FrameTemplate:
         if self._count != 1:
             raise ValueError(f"frame() packs one frame; this template packs {self._count}")
         buf = self._buf
+        view = self._view
         self._pack(buf, 0, self._header, *fields)
-        end = _HEADER_V2 + self._size  # where the CRC goes
-        while end > _HEADER_V2 + 1 and buf[end - 1] == 0:
-            end -= 1
+        # The payload without its trailing zeros (one byte at least), where the CRC goes.
+        end = _HEADER_V2 + max(
+            1, len(view[_HEADER_V2 : _HEADER_V2 + self._size].tobytes().rstrip(b"\0"))
+        )
         codec = self._codec
         mav = codec.mav
         buf[1] = end - _HEADER_V2
         buf[4] = mav.seq
-        crc = x25_crc(buf[1:end], self._crc_extra)
+        if _MCRF4XX is not None:  # CRC_EXTRA where the CRC goes: one call over a view
+            buf[end] = self._crc_extra
+            crc = _MCRF4XX(view[1 : end + 1], 0xFFFF)
+        else:
+            crc = x25_crc(buf[1:end], self._crc_extra)
         buf[end] = crc & 0xFF
         buf[end + 1] = crc >> 8
-        frame = bytes(buf[: end + _CRC_LEN])
+        frame = view[: end + _CRC_LEN].tobytes()
         if codec.signing is not None:
             frame = codec.signing.sign(frame)
         mav.seq = (mav.seq + 1) % 256
@@ -311,6 +326,10 @@ class MavlinkCodec:
         Sign outgoing frames and filter incoming ones by it (default: no signing).
     raw_ids : iterable of int
         Message ids handed out as :class:`RawFrame` (checked, not decoded; MAVLink 2 only).
+    compiled : bool, optional
+        Split the raw frames with the compiled scanner (``daemon._framing``): None when it
+        is built (and ``IHMPC_KERNELS`` is not ``python``), True requires it, False never.
+        The same frames and counters either way; never with ``signing``.
     """
 
     def __init__(
@@ -320,6 +339,7 @@ class MavlinkCodec:
         component_id: int,
         signing: Signing | None = None,
         raw_ids: frozenset[int] | set[int] | tuple[int, ...] = (),
+        compiled: bool | None = None,
     ) -> None:
         if not 1 <= system_id <= 255 or not 0 <= component_id <= 255:
             raise ValueError(f"invalid MAVLink ids {system_id}/{component_id}")
@@ -328,6 +348,15 @@ class MavlinkCodec:
         self._raw_extra: dict[int, int] = {
             int(i): int(mavlink.mavlink_map[i].crc_extra) for i in raw_ids
         }
+        if compiled and _framing is None:
+            raise ImportError("daemon._framing is not built (or IHMPC_KERNELS=python)")
+        self._scanner: Any = None
+        if self._raw_extra and _framing is not None and compiled is not False:
+            table = array.array("h", [-1]) * (1 << 16)
+            for msg_id, extra in self._raw_extra.items():
+                if msg_id < len(table):  # a larger id goes through the Python loop
+                    table[msg_id] = extra
+            self._scanner = _framing.Scanner(RawFrame, table)
         self._buf = bytearray()
         self._bytes_in = 0
         self._frames_ok = 0
@@ -379,10 +408,16 @@ class MavlinkCodec:
             buf: bytes | bytearray = pending
         else:
             buf = data if data.__class__ is bytes else bytes(data)
-        out: list[Any] = []
         raw_extra = self._raw_extra
         mcrf4xx = _MCRF4XX
-        i = 0
+        scanner = self._scanner if self.signing is None else None
+        out: list[Any]
+        i: int
+        if scanner is not None:  # the leading raw frames, compiled (the usual read: all)
+            out, i = scanner.scan(buf, 0)
+            self._frames_ok += len(out)
+        else:
+            out, i = [], 0
         n = len(buf)
         while i < n:
             stx = buf[i]
@@ -468,6 +503,10 @@ class MavlinkCodec:
             ):
                 continue  # refused (counted by the signing state)
             out.append(msg)
+            if scanner is not None and i < n:  # raw frames after a decoded one
+                more, i = scanner.scan(buf, i)
+                self._frames_ok += len(more)
+                out += more
         if buf is pending:
             del pending[:i]
         elif i < n:

@@ -302,7 +302,7 @@ class ControlLoop:
             frame=frame,
             type_mask=type_mask,
         )
-        if why is None and core.setpoint == before:
+        if why is None and (core.setpoint is before or core.setpoint == before):
             return  # the same set-point again (a client streaming it): nothing to say
         if why is not None:
             self.setpoint_refusals += 1

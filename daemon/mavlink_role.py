@@ -118,6 +118,8 @@ _SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 _DECODED_IDS = frozenset((_COMMAND_ACK, _PARAM_VALUE))
 """The messages the role handles as pymavlink messages (besides a composite state's)."""
 # Payloads in wire order, unpacked from their checked frames (daemon.codec.unpack_payload).
+_RAW_HANDLED = frozenset((MSG_ODOMETRY, _SYSTEM_TIME, _TIMESYNC, _HEARTBEAT, _POSITION_TARGET))
+"""The raw message ids :meth:`MavlinkRole.feed` acts on; any other raw frame is recorded only."""
 _POSITION_TARGET_PAYLOAD = mavlink.MAVLink_set_position_target_local_ned_message.unpacker
 _HEARTBEAT_PAYLOAD = mavlink.MAVLink_heartbeat_message.unpacker
 _SYSTEM_TIME_PAYLOAD = mavlink.MAVLink_system_time_message.unpacker
@@ -424,12 +426,19 @@ class MavlinkRole:
         wall = self._unix_clock()
         record = self._record
         ap_sys, ap_comp = self.autopilot
+        handled = _RAW_HANDLED
         new_state = False
         for m in msgs:
             if m.__class__ is RawFrame:  # not decoded (the hot path)
-                from_autopilot = m.system == ap_sys and m.component == ap_comp
                 mid = m.msg_id
                 frame = m.frame
+                if mid not in handled:  # recorded only (the 1 Hz status messages)
+                    if sim is not None:
+                        t_rx_s = sim()
+                        wall = self._unix_clock()
+                    record(frame, wall)
+                    continue
+                from_autopilot = m.system == ap_sys and m.component == ap_comp
                 fields = None
                 if from_autopilot and mid == MSG_ODOMETRY:
                     fields = unpack_odometry(frame)

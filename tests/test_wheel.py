@@ -104,6 +104,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 _KERNELS = "import mpc._native as k; print(k.description)"
+_FRAMING = "from daemon import codec; print('python' if codec._framing is None else 'compiled')"
 
 
 def test_the_wheel_builds_the_compiled_kernels(wheel: Path, venv: Path, tmp_path: Path) -> None:
@@ -111,8 +112,11 @@ def test_the_wheel_builds_the_compiled_kernels(wheel: Path, venv: Path, tmp_path
         pytest.skip("no C compiler: the wheel holds no mpc._kernels")
     names = zipfile.ZipFile(wheel).namelist()
     assert any(n.startswith("mpc/_kernels.") and n.endswith(".so") for n in names), names
+    assert any(n.startswith("daemon/_framing.") and n.endswith(".so") for n in names), names
     out = _run([str(venv / "bin" / "python"), "-c", _KERNELS], tmp_path, 60).stdout
     assert out.startswith("compiled (mpc._kernels)")
+    out = _run([str(venv / "bin" / "python"), "-c", _FRAMING], tmp_path, 60).stdout
+    assert out.strip() == "compiled", out
 
 
 def test_the_sdist_carries_the_kernels_and_builds_them(
@@ -134,6 +138,7 @@ def test_the_sdist_carries_the_kernels_and_builds_them(
     with tarfile.open(tarball) as tar:
         names = tar.getnames()
     assert any(n.endswith("/mpc/_kernels.c") for n in names)
+    assert any(n.endswith("/daemon/_framing.c") for n in names)
     assert any(n.endswith("/setup.py") for n in names)
     out = tmp_path_factory.mktemp("sdist-wheel")
     _run(
@@ -145,6 +150,7 @@ def test_the_sdist_carries_the_kernels_and_builds_them(
     (built,) = out.glob("ihmpc-*.whl")
     wheel_names = zipfile.ZipFile(built).namelist()
     assert any(n.startswith("mpc/_kernels.") and n.endswith(".so") for n in wheel_names)
+    assert any(n.startswith("daemon/_framing.") and n.endswith(".so") for n in wheel_names)
 
 
 def test_without_a_compiler_the_wheel_falls_back_to_numpy(
@@ -157,6 +163,8 @@ def test_without_a_compiler_the_wheel_falls_back_to_numpy(
     target = _install(built, tmp_path_factory.mktemp("venv-nocc") / "venv")
     out = _run([str(target / "bin" / "python"), "-c", _KERNELS], tmp_path, 60).stdout
     assert out.startswith("pure Python (mpc._kernels not built"), out
+    out = _run([str(target / "bin" / "python"), "-c", _FRAMING], tmp_path, 60).stdout
+    assert out.strip() == "python", out
     code = (
         "import numpy as np; from mpc import Controller; "
         "from mpc.models.flying_platform import FlyingPlatform as P; "

@@ -254,3 +254,114 @@ def test_x25_crc_is_pymavlinks() -> None:
     crc.accumulate(bytes((mavlink.MAVLink_odometry_message.crc_extra,)))
     assert x25_crc(frame[1:-2], mavlink.MAVLink_odometry_message.crc_extra) == crc.crc
     assert crc.crc == frame[-2] | frame[-1] << 8
+
+
+def _mixed_frames(kinds: list[int]) -> list[bytes]:
+    """Frames of raw ids (ODOMETRY, HEARTBEAT, SYSTEM_TIME, signed-flag ATTITUDE_QUATERNION),
+    a decoded one (COMMAND_ACK) and MAVLink 1, one per entry of ``kinds``."""
+    out = []
+    for k, kind in enumerate(kinds):
+        if kind == 0:
+            out.append(_odometry_frame([0.01 * k] * 13, (1, 12, k % 256), math.nan))
+            continue
+        if kind == 1:
+            m: Any = _sender.heartbeat_encode(2, 12, 129, 6 << 16, 4)
+        elif kind == 2:
+            m = _sender.system_time_encode(k * 1000, k)
+        elif kind == 3:
+            m = _sender.command_ack_encode(511, 0)
+        elif kind == 4:
+            m = _sender.attitude_quaternion_encode(k, 1, 0, 0, 0, 0.1, 0.2, 0.3)
+        else:  # MAVLink 1: the codec's Python loop (never raw)
+            v1 = mavlink.MAVLink(None, 1, 1)
+            v1.WIRE_PROTOCOL_VERSION = "1.0"
+            m = v1.heartbeat_encode(2, 12, 129, 0, 4)
+            out.append(bytes(m.pack(v1, force_mavlink1=True)))
+            continue
+        frame = bytearray(m.pack(_sender))
+        _sender.seq = (_sender.seq + 1) % 256
+        if kind == 4:  # the signed flag and a 13-byte signature (not checked without signing)
+            frame[2] |= 0x01
+            end = 10 + frame[1]
+            crc = x25_crc(bytes(frame[1:end]), m.crc_extra)  # the flag is in the CRC
+            frame[end], frame[end + 1] = crc & 0xFF, crc >> 8
+            frame += bytes(range(13))
+        out.append(bytes(frame))
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.integers(0, 5), min_size=1, max_size=14),
+    st.lists(st.integers(1, 90), min_size=1, max_size=8),
+    st.data(),
+)
+def test_the_compiled_framing_is_the_python_loop(
+    kinds: list[int], cuts: list[int], data: st.DataObject
+) -> None:
+    """daemon._framing's scanner against the Python loop: the same messages (type, frame,
+    id, source) and the same counters from any mix of raw and decoded ids, MAVLink 1,
+    signed-flag frames, garbage, a corrupted byte and reads cut anywhere."""
+    from daemon import codec as codec_module
+
+    if codec_module._framing is None:
+        import pytest
+
+        pytest.skip("daemon._framing is not built here")
+    frames = _mixed_frames(kinds)
+    chunks = []
+    for f in frames:
+        chunks += [data.draw(st.binary(max_size=6)), f]
+    stream = bytearray(b"".join(chunks))
+    corrupted = data.draw(st.booleans())
+    if corrupted:
+        stream[data.draw(st.integers(0, len(stream) - 1))] ^= data.draw(st.integers(1, 255))
+    raw_ids = frozenset(mavlink.mavlink_map) - {mavlink.MAVLINK_MSG_ID_COMMAND_ACK}
+    codecs = [
+        MavlinkCodec(system_id=1, component_id=191, raw_ids=raw_ids, compiled=flag)
+        for flag in (True, False)
+    ]
+    assert codecs[0]._scanner is not None and codecs[1]._scanner is None
+    got: list[list[tuple[Any, ...]]] = [[], []]
+    i = k = 0
+    while i < len(stream):
+        step = cuts[k % len(cuts)]
+        for out, codec in zip(got, codecs, strict=True):
+            out += [
+                (m.__class__, bytes(m.get_msgbuf()), m.get_msgId(), m.get_srcSystem())
+                for m in codec.feed(bytes(stream[i : i + step]))
+            ]
+        i += step
+        k += 1
+    assert got[0] == got[1]
+    assert codecs[0].counters == codecs[1].counters
+    assert codecs[0].buffered == codecs[1].buffered
+    if not corrupted:  # garbage costs no frame: every one came out, in order
+        assert [frame for _, frame, _, _ in got[0]] == frames
+
+
+def test_the_scanner_takes_the_raw_frames_and_stops_at_anything_else() -> None:
+    """The scanner's own contract: the leading raw frames as RawFrames, and where it stopped
+    (a decoded id, MAVLink 1, garbage, a bad CRC), for the Python loop to go on from."""
+    from daemon import codec as codec_module
+
+    if codec_module._framing is None:
+        import pytest
+
+        pytest.skip("daemon._framing is not built here")
+    raw_ids = frozenset(mavlink.mavlink_map) - {mavlink.MAVLINK_MSG_ID_COMMAND_ACK}
+    scanner = MavlinkCodec(system_id=1, component_id=191, raw_ids=raw_ids)._scanner
+    raw = _mixed_frames([0, 1, 2, 4])
+    for tail in (_mixed_frames([3])[0], _mixed_frames([5])[0], b"\x00\xfd", b""):
+        stream = b"".join(raw) + tail
+        frames, stop = scanner.scan(stream, 0)
+        assert [f.__class__ for f in frames] == [RawFrame] * 4
+        assert [(f.frame, f.msg_id, f.system, f.component) for f in frames] == [
+            (r, r[7] | r[8] << 8, 1, 1) for r in raw
+        ]
+        assert stop == len(stream) - len(tail)
+    bad = bytearray(raw[1])
+    bad[-1] ^= 0xFF
+    frames, stop = scanner.scan(raw[0] + bytes(bad) + raw[2], 0)
+    assert len(frames) == 1 and stop == len(raw[0])
+    assert scanner.scan(b"".join(raw), len(raw[0]))[1] == sum(map(len, raw))

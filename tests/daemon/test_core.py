@@ -131,6 +131,39 @@ def test_setpoint_requests_are_validated_and_yaw_unwrapped(controller: Controlle
     assert core.reference_vector[8] == pytest.approx(2 * math.pi - 3.1)
 
 
+def test_a_streamed_setpoint_is_one_comparison_and_a_changed_world_checks_again(
+    controller: Controller,
+) -> None:
+    """A client re-sending its set-point (every second, or at the link's rate) is accepted at
+    once when nothing changed; a new config, or a set-point set another way, runs the checks
+    again."""
+    import dataclasses
+
+    core = Drive(controller).core
+    local_ned = 1
+    assert core.request_setpoint((1.0, 2.0, -3.0), 0.5, frame=local_ned, type_mask=0) is None
+    made = core.setpoint
+    assert core.request_setpoint((1.0, 2.0, -3.0), 0.5, frame=local_ned, type_mask=0) is None
+    assert core.setpoint is made  # not even a new Setpoint
+    # The box shrinks (a reload of [reference]): the same request is refused now.
+    core.reference_config = dataclasses.replace(
+        core.reference_config, box_max_ned_m=(0.5, 0.5, 0.0)
+    )
+    assert core.request_setpoint((1.0, 2.0, -3.0), 0.5, frame=local_ned, type_mask=0) == (
+        "outside the box"
+    )
+    core.reference_config = ReferenceConfig()
+    assert core.request_setpoint((1.0, 2.0, -3.0), 0.5, frame=local_ned, type_mask=0) is None
+    # Set another way (the loop's reset, a replay): the same request is applied again.
+    core.set_setpoint(Setpoint((0.0, 0.0, -1.0), 0.0))
+    assert core.request_setpoint((1.0, 2.0, -3.0), 0.5, frame=local_ned, type_mask=0) is None
+    assert core.setpoint == Setpoint((1.0, 2.0, -3.0), 0.5)
+    # YAW_IGNORE repeated keeps the yaw of the set-point it was accepted with.
+    core.request_setpoint((1.0, 2.0, -3.0), math.nan, frame=local_ned, type_mask=1 << 10)
+    core.request_setpoint((1.0, 2.0, -3.0), math.nan, frame=local_ned, type_mask=1 << 10)
+    assert core.setpoint.yaw_rad == 0.5
+
+
 def test_a_far_setpoint_is_governed_in_the_record(controller: Controller) -> None:
     d = Drive(controller)
     d.tick(state=False)
