@@ -7,7 +7,8 @@
  * incompat flag, a raw message id, the CRC with its CRC_EXTRA right — and stops at the first
  * byte that is anything else (garbage, MAVLink 1, a decoded id, an incomplete or bad frame),
  * where the Python loop takes over in the state it would have reached itself: the same frames,
- * the same objects (daemon.codec.RawFrame), the same counters (tests/daemon/test_codec.py).
+ * the same counters (tests/daemon/test_codec.py). Its RawFrame type is daemon.codec.RawFrame
+ * wherever the module is built (the Python loop makes them too).
  * Signing is not done here: with a Signing the codec does not call it.
  *
  * Plain C99 on the CPython API with the buffer protocol; built by setup.py, optional=True
@@ -15,7 +16,9 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <stddef.h>
 #include <string.h>
+#include <structmember.h>
 
 #define STX_V2 0xFD
 #define HEADER_V2 10
@@ -24,13 +27,97 @@
 #define IFLAG_SIGNED 0x01
 #define IDS (1 << 16) /* message ids the table covers: the common dialect's are below */
 
+/* ---------------------------------------------------------------- RawFrame ------------ */
+
+/* daemon.codec.RawFrame where this module is built: the same attributes and methods as the
+ * Python class it replaces there (frame, msg_id, system, component; pymavlink's get_msgId,
+ * get_srcSystem, get_srcComponent, get_msgbuf), made without an interpreted __init__. */
 typedef struct {
     PyObject_HEAD
-    PyTypeObject *raw_type; /* daemon.codec.RawFrame */
-    short extra[IDS];       /* CRC_EXTRA of each raw id; -1: not a raw id */
-} Scanner;
+    PyObject *frame; /* bytes */
+    long msg_id;
+    int system, component;
+} RawFrame;
 
-static PyObject *name_frame, *name_msg_id, *name_system, *name_component;
+static PyTypeObject RawFrameType;
+
+static PyObject *raw_new(PyObject *frame, long msg_id, int system, int component) {
+    RawFrame *self = PyObject_New(RawFrame, &RawFrameType);
+    if (!self) return NULL;
+    Py_INCREF(frame);
+    self->frame = frame;
+    self->msg_id = msg_id, self->system = system, self->component = component;
+    return (PyObject *)self;
+}
+
+static PyObject *RawFrame_tp_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
+    static char *names[] = {"frame", "msg_id", "system", "component", NULL};
+    PyObject *frame;
+    long msg_id;
+    int system, component;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "Slii", names, &frame, &msg_id, &system,
+                                     &component))
+        return NULL;
+    return raw_new(frame, msg_id, system, component);
+}
+
+static void RawFrame_dealloc(RawFrame *self) {
+    Py_XDECREF(self->frame);
+    PyObject_Free(self);
+}
+
+static PyObject *RawFrame_repr(RawFrame *self) {
+    return PyUnicode_FromFormat("RawFrame(id %ld from %d/%d)", self->msg_id, self->system,
+                                self->component);
+}
+
+static PyObject *RawFrame_get_msgId(RawFrame *self, PyObject *unused) {
+    return PyLong_FromLong(self->msg_id);
+}
+static PyObject *RawFrame_get_srcSystem(RawFrame *self, PyObject *unused) {
+    return PyLong_FromLong(self->system);
+}
+static PyObject *RawFrame_get_srcComponent(RawFrame *self, PyObject *unused) {
+    return PyLong_FromLong(self->component);
+}
+static PyObject *RawFrame_get_msgbuf(RawFrame *self, PyObject *unused) {
+    Py_INCREF(self->frame);
+    return self->frame;
+}
+
+static PyMemberDef RawFrame_members[] = {
+    {"frame", T_OBJECT_EX, offsetof(RawFrame, frame), READONLY, "the whole frame, bytes"},
+    {"msg_id", T_LONG, offsetof(RawFrame, msg_id), READONLY, "its message id"},
+    {"system", T_INT, offsetof(RawFrame, system), READONLY, "its source system"},
+    {"component", T_INT, offsetof(RawFrame, component), READONLY, "its source component"},
+    {NULL, 0, 0, 0, NULL}};
+
+static PyMethodDef RawFrame_methods[] = {
+    {"get_msgId", (PyCFunction)RawFrame_get_msgId, METH_NOARGS, "pymavlink's name"},
+    {"get_srcSystem", (PyCFunction)RawFrame_get_srcSystem, METH_NOARGS, "pymavlink's name"},
+    {"get_srcComponent", (PyCFunction)RawFrame_get_srcComponent, METH_NOARGS,
+     "pymavlink's name"},
+    {"get_msgbuf", (PyCFunction)RawFrame_get_msgbuf, METH_NOARGS, "pymavlink's name"},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject RawFrameType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "daemon.codec.RawFrame",
+    .tp_basicsize = sizeof(RawFrame),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "A CRC-checked frame of one of the codec's raw_ids, not decoded",
+    .tp_new = RawFrame_tp_new,
+    .tp_dealloc = (destructor)RawFrame_dealloc,
+    .tp_repr = (reprfunc)RawFrame_repr,
+    .tp_members = RawFrame_members,
+    .tp_methods = RawFrame_methods,
+};
+
+/* ---------------------------------------------------------------- the scanner ---------- */
+
+typedef struct {
+    PyObject_HEAD
+    short extra[IDS]; /* CRC_EXTRA of each raw id; -1: not a raw id */
+} Scanner;
 
 /* MAVLink's crc_accumulate (CRC-16/MCRF4XX, as pymavlink's x25crc and fastcrc's). */
 static inline unsigned short accumulate(unsigned char byte, unsigned short crc) {
@@ -40,15 +127,12 @@ static inline unsigned short accumulate(unsigned char byte, unsigned short crc) 
                             (tmp >> 4));
 }
 
-static void Scanner_dealloc(Scanner *self) {
-    Py_XDECREF(self->raw_type);
-    Py_TYPE(self)->tp_free((PyObject *)self);
-}
+static void Scanner_dealloc(Scanner *self) { Py_TYPE(self)->tp_free((PyObject *)self); }
 
-/* Scanner(raw_type, table): table holds 65536 int16, the CRC_EXTRA of each raw id, -1 else. */
+/* Scanner(table): table holds 65536 int16, the CRC_EXTRA of each raw id, -1 else. */
 static int Scanner_init(Scanner *self, PyObject *args, PyObject *kw) {
-    PyObject *type, *table;
-    if (!PyArg_ParseTuple(args, "O!O", &PyType_Type, &type, &table)) return -1;
+    PyObject *table;
+    if (!PyArg_ParseTuple(args, "O", &table)) return -1;
     Py_buffer view;
     if (PyObject_GetBuffer(table, &view, PyBUF_C_CONTIGUOUS) < 0) return -1;
     if (view.len != (Py_ssize_t)sizeof(self->extra) || view.itemsize != (Py_ssize_t)sizeof(short)) {
@@ -58,34 +142,22 @@ static int Scanner_init(Scanner *self, PyObject *args, PyObject *kw) {
     }
     memcpy(self->extra, view.buf, sizeof(self->extra));
     PyBuffer_Release(&view);
-    Py_INCREF(type);
-    Py_XSETREF(self->raw_type, (PyTypeObject *)type);
     return 0;
 }
 
-/* A RawFrame(frame, msg_id, system, component) without its __init__ (its slots set). */
-static PyObject *raw_frame(PyTypeObject *type, const unsigned char *frame, Py_ssize_t length,
-                           long msg_id) {
-    PyObject *obj = type->tp_alloc(type, 0);
-    if (!obj) return NULL;
-    PyObject *values[4] = {PyBytes_FromStringAndSize((const char *)frame, length),
-                           PyLong_FromLong(msg_id), PyLong_FromLong(frame[5]),
-                           PyLong_FromLong(frame[6])};
-    PyObject *names[4] = {name_frame, name_msg_id, name_system, name_component};
-    int ok = 1;
-    for (int k = 0; k < 4; k++) {
-        if (ok && (!values[k] || PyObject_SetAttr(obj, names[k], values[k]) < 0)) ok = 0;
-        Py_XDECREF(values[k]);
-    }
-    if (!ok) Py_CLEAR(obj);
-    return obj;
+/* The RawFrame of frame[:length]. */
+static PyObject *raw_frame(const unsigned char *frame, Py_ssize_t length, long msg_id) {
+    PyObject *bytes = PyBytes_FromStringAndSize((const char *)frame, length);
+    if (!bytes) return NULL;
+    PyObject *raw = raw_new(bytes, msg_id, frame[5], frame[6]);
+    Py_DECREF(bytes);
+    return raw;
 }
 
 /* scan(buf, start) -> (frames, stop): the RawFrames of the raw frames from buf[start] on, up
  * to stop, where the first byte that is not the start of one is (or the end of buf). */
 static PyObject *Scanner_scan(Scanner *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 2) return PyErr_Format(PyExc_TypeError, "scan: 2 arguments");
-    if (!self->raw_type) return PyErr_Format(PyExc_RuntimeError, "scan: not initialised");
     Py_ssize_t i = PyLong_AsSsize_t(args[1]);
     if (i == -1 && PyErr_Occurred()) return NULL;
     Py_buffer view;
@@ -112,7 +184,7 @@ static PyObject *Scanner_scan(Scanner *self, PyObject *const *args, Py_ssize_t n
         for (Py_ssize_t k = 1; k < end; k++) crc = accumulate(f[k], crc);
         crc = accumulate((unsigned char)self->extra[msg_id], crc);
         if ((unsigned short)(f[end] | f[end + 1] << 8) != crc) break;
-        PyObject *raw = raw_frame(self->raw_type, f, length, msg_id);
+        PyObject *raw = raw_frame(f, length, msg_id);
         if (!raw || PyList_Append(out, raw) < 0) {
             Py_XDECREF(raw);
             Py_DECREF(out);
@@ -146,14 +218,15 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "daemon._framing",
                                     "MAVLink 2 framing of raw frames, compiled", -1, NULL};
 
 PyMODINIT_FUNC PyInit__framing(void) {
-    name_frame = PyUnicode_InternFromString("frame");
-    name_msg_id = PyUnicode_InternFromString("msg_id");
-    name_system = PyUnicode_InternFromString("system");
-    name_component = PyUnicode_InternFromString("component");
-    if (!name_frame || !name_msg_id || !name_system || !name_component) return NULL;
-    if (PyType_Ready(&ScannerType) < 0) return NULL;
+    if (PyType_Ready(&ScannerType) < 0 || PyType_Ready(&RawFrameType) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (!m) return NULL;
+    Py_INCREF(&RawFrameType);
+    if (PyModule_AddObject(m, "RawFrame", (PyObject *)&RawFrameType) < 0) {
+        Py_DECREF(&RawFrameType);
+        Py_DECREF(m);
+        return NULL;
+    }
     Py_INCREF(&ScannerType);
     if (PyModule_AddObject(m, "Scanner", (PyObject *)&ScannerType) < 0) {
         Py_DECREF(&ScannerType);

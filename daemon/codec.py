@@ -114,6 +114,12 @@ class RawFrame:
         return f"RawFrame(id {self.msg_id} from {self.system}/{self.component})"
 
 
+PyRawFrame = RawFrame
+"""The Python class, kept under this name where the compiled one replaces it (tests)."""
+if _framing is not None:  # the same class in C (daemon/_framing.c), built without an __init__
+    RawFrame = _framing.RawFrame  # type: ignore[misc]
+
+
 def unpack_payload(frame: bytes, layout: struct.Struct) -> tuple[Any, ...]:
     """The first ``layout.size`` payload bytes of a MAVLink 2 frame, unpacked; a payload
     MAVLink 2 cut short (trailing zeros) is padded with zeros, as pymavlink does."""
@@ -356,7 +362,7 @@ class MavlinkCodec:
             for msg_id, extra in self._raw_extra.items():
                 if msg_id < len(table):  # a larger id goes through the Python loop
                     table[msg_id] = extra
-            self._scanner = _framing.Scanner(RawFrame, table)
+            self._scanner = _framing.Scanner(table)
         self._buf = bytearray()
         self._bytes_in = 0
         self._frames_ok = 0

@@ -26,8 +26,8 @@ Incoming, from the configured autopilot system/component only:
   (:mod:`daemon.px4_params`), read by :meth:`~MavlinkRole.params_loop` on link-up and after a
   reboot and handed to ``on_params``.
 
-Only COMMAND_ACK, PARAM_VALUE and a composite state's messages are decoded by pymavlink;
-ODOMETRY (every tick), TIMESYNC (ten a second), HEARTBEAT, SYSTEM_TIME and set-points are
+Only PARAM_VALUE and a composite state's messages are decoded by pymavlink; ODOMETRY (every
+tick), TIMESYNC (ten a second), HEARTBEAT, SYSTEM_TIME, COMMAND_ACK and set-points are
 unpacked from their checked frames (their fields only), and every other known message is
 checked, recorded and not decoded. STATUSTEXT, TIMESYNC answers and the setpoints are packed
 in place (:class:`daemon.codec.FrameTemplate`), byte for byte pymavlink's; a tick's
@@ -115,14 +115,17 @@ _TIMESYNC = mavlink.MAVLINK_MSG_ID_TIMESYNC
 _POSITION_TARGET = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 _SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
-_DECODED_IDS = frozenset((_COMMAND_ACK, _PARAM_VALUE))
+_DECODED_IDS = frozenset((_PARAM_VALUE,))
 """The messages the role handles as pymavlink messages (besides a composite state's)."""
 # Payloads in wire order, unpacked from their checked frames (daemon.codec.unpack_payload).
-_RAW_HANDLED = frozenset((MSG_ODOMETRY, _SYSTEM_TIME, _TIMESYNC, _HEARTBEAT, _POSITION_TARGET))
+_RAW_HANDLED = frozenset(
+    (MSG_ODOMETRY, _SYSTEM_TIME, _TIMESYNC, _HEARTBEAT, _POSITION_TARGET, _COMMAND_ACK)
+)
 """The raw message ids :meth:`MavlinkRole.feed` acts on; any other raw frame is recorded only."""
 _POSITION_TARGET_PAYLOAD = mavlink.MAVLink_set_position_target_local_ned_message.unpacker
 _HEARTBEAT_PAYLOAD = mavlink.MAVLink_heartbeat_message.unpacker
 _SYSTEM_TIME_PAYLOAD = mavlink.MAVLink_system_time_message.unpacker
+_COMMAND_ACK_PAYLOAD = mavlink.MAVLink_command_ack_message.unpacker
 UNUSED_STREAMS = (
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     MSG_ATTITUDE_QUATERNION,
@@ -443,10 +446,10 @@ class MavlinkRole:
                 if from_autopilot and mid == MSG_ODOMETRY:
                     fields = unpack_odometry(frame)
                     ap_s: float | None = fields[0] * 1e-6
-                elif from_autopilot and mid == _SYSTEM_TIME:
+                elif sim is not None and from_autopilot and mid == _SYSTEM_TIME:
                     ap_s = unpack_payload(frame, _SYSTEM_TIME_PAYLOAD)[1] * 1e-3
                 else:
-                    ap_s = None
+                    ap_s = None  # (SYSTEM_TIME's time only moves a lockstep clock)
                 if sim is not None:
                     # Lockstep: the message's own time is the clock (SimClock); stamps follow.
                     if ap_s is not None:
@@ -471,6 +474,11 @@ class MavlinkRole:
                 elif from_autopilot and mid == _SYSTEM_TIME:
                     if self._on_beacon is not None:
                         self._on_beacon(t_rx_s)
+                elif from_autopilot and mid == _COMMAND_ACK:
+                    command, result = unpack_payload(frame, _COMMAND_ACK_PAYLOAD)[:2]
+                    fut = self._pending.get(command)
+                    if fut is not None and not fut.done():
+                        fut.set_result(result)
                 elif mid == _POSITION_TARGET:
                     (_, x, y, z, _, _, _, _, _, _, yaw, _, mask, target_sys, target_comp,
                      to_frame) = unpack_payload(frame, _POSITION_TARGET_PAYLOAD)  # fmt: skip
@@ -500,10 +508,6 @@ class MavlinkRole:
                             self._ask_autopilot()
                 elif mid == _HEARTBEAT:
                     self._on_heartbeat(m, t_rx_s)
-                elif mid == _COMMAND_ACK:
-                    fut = self._pending.get(m.command)
-                    if fut is not None and not fut.done():
-                        fut.set_result(int(m.result))
                 elif mid == _TIMESYNC:
                     self._on_timesync(m)
                 elif mid == _PARAM_VALUE:

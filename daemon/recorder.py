@@ -59,6 +59,7 @@ import contextlib
 import errno
 import json
 import logging
+import math
 import os
 import queue
 import struct
@@ -486,6 +487,8 @@ class Recorder:
         self._handed = 0  # rows handed to the writer
         self._raw = bytearray()
         self._raw_frames = 0
+        self._stamp_s = math.nan  # the last stamp's time (NaN: none yet) and its bytes
+        self._stamp = b""
         self._tick: _Stream | None = None
         self._tlog: _Stream | None = None
         self._events: _Stream | None = None
@@ -611,7 +614,11 @@ class Recorder:
         if self._tlog is None:
             return
         raw = self._raw
-        stamp = _STAMP(int(t_unix_s * 1e6))
+        if t_unix_s == self._stamp_s:  # the frames of one read share the read's time
+            stamp = self._stamp
+        else:
+            self._stamp = stamp = _STAMP(int(t_unix_s * 1e6))
+            self._stamp_s = t_unix_s
         n = len(frame)
         # _frame_size(frame, 0), written out (three calls a tick).
         if frame[0] == 0xFD and n > 2:

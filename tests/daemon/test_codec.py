@@ -365,3 +365,34 @@ def test_the_scanner_takes_the_raw_frames_and_stops_at_anything_else() -> None:
     frames, stop = scanner.scan(raw[0] + bytes(bad) + raw[2], 0)
     assert len(frames) == 1 and stop == len(raw[0])
     assert scanner.scan(b"".join(raw), len(raw[0]))[1] == sum(map(len, raw))
+
+
+def test_the_compiled_raw_frame_is_the_python_one() -> None:
+    """Where daemon._framing is built its RawFrame is the codec's: the same attributes,
+    pymavlink's methods and the repr of the Python class."""
+    from daemon import codec as codec_module
+
+    if codec_module._framing is None:
+        import pytest
+
+        pytest.skip("daemon._framing is not built here")
+    frame = _mixed_frames([0])[0]
+    c = codec_module.RawFrame(frame, 331, 1, 200)
+    py = codec_module.PyRawFrame(frame, 331, 1, 200)
+    assert type(c) is not type(py) and type(c).__name__ == "RawFrame"
+    for a, b in ((c, py), (codec_module.RawFrame(frame=b"", msg_id=0, system=0, component=0),
+                           codec_module.PyRawFrame(b"", 0, 0, 0))):  # fmt: skip
+        assert (a.frame, a.msg_id, a.system, a.component) == (
+            b.frame, b.msg_id, b.system, b.component
+        )  # fmt: skip
+        assert (a.get_msgbuf(), a.get_msgId(), a.get_srcSystem(), a.get_srcComponent()) == (
+            b.get_msgbuf(), b.get_msgId(), b.get_srcSystem(), b.get_srcComponent()
+        )  # fmt: skip
+        assert repr(a) == repr(b)
+    assert c.get_msgbuf() is frame
+    import pytest
+
+    with pytest.raises(AttributeError):
+        c.msg_id = 1  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        codec_module.RawFrame(bytearray(frame), 331, 1, 1)
