@@ -830,8 +830,9 @@ class Problem:
         instants' after them. The rows active in the last QP (``warm`` ≠ 0) and the new ones
         make a relaxation of (9); its optimum is (9)'s own when it satisfies, exactly, every
         row left out (a relaxation's optimum that is feasible is optimal, and (9)'s optimum
-        is unique). The backend then sees a third to a half of the rows (docs/algorithm.md
-        §5). None: nothing to leave out, or a row left out is not satisfied (solve (9) whole).
+        is unique). The backend then sees a third to a half of the rows (docs/algorithm.md §4,
+        item 5). None: nothing to leave out, or a row left out is not satisfied (solve (9)
+        whole).
         """
         keep = np.ones(G.shape[0], dtype=bool)
         keep[:upto] = warm[:upto] != 0
