@@ -151,7 +151,7 @@ class ControlCore:
         # The last accepted request's arguments, its config and the set-point it made: a
         # client streams the same set-point (1 Hz from ihmpc fly, up to the link's rate from a
         # ground station), which is then one tuple comparison, not the checks again.
-        self._last_request: tuple[Any, ...] | None = None
+        self._last_request: tuple[tuple[Any, ...], ReferenceConfig, Setpoint] | None = None
         self._x = np.zeros(12)
         self._x_ref = np.zeros(12)
         self._x_error = np.zeros(12)
@@ -178,13 +178,9 @@ class ControlCore:
         refused. With YAW_IGNORE in ``type_mask`` (or ``yaw_rad`` None) the current yaw is kept.
         """
         cfg = self.reference_config
+        request = (position_ned_m, yaw_rad, frame, type_mask)
         last = self._last_request
-        if (
-            last is not None
-            and last[5] is self.setpoint
-            and last[4] is cfg
-            and last[:4] == (position_ned_m, yaw_rad, frame, type_mask)
-        ):
+        if last is not None and last[2] is self.setpoint and last[1] is cfg and last[0] == request:
             return None  # the same request, the same config, the set-point it made stands
         if not cfg.accept_setpoints:
             return "setpoints disabled"
@@ -202,7 +198,7 @@ class ControlCore:
         if not all(lo[i] <= position_ned_m[i] <= hi[i] for i in range(3)):
             return "outside the box"
         self.set_setpoint(Setpoint(position_ned_m, math.remainder(yaw, 2 * math.pi)))
-        self._last_request = (position_ned_m, yaw_rad, frame, type_mask, cfg, self.setpoint)
+        self._last_request = (request, cfg, self.setpoint)
         return None
 
     def set_setpoint(self, setpoint: Setpoint) -> bool:

@@ -1015,6 +1015,31 @@ t1:
     return NULL;
 }
 
+/* out (nc s,) = base + K N ξ: the rows of the plan. */
+static void plan_rows(const Solver *self, const double *base, const double *xi, double *out) {
+    const Py_ssize_t rows = (Py_ssize_t)self->nc * self->s;
+    combine(self->KNt, xi, self->nf, rows, out, 0);
+    for (Py_ssize_t i = 0; i < rows; i++) out[i] = base[i] + out[i];
+}
+
+/* ½ xᵀ P_s x (+ ½ ξᵀ ξ when xi is not NULL): the plan's cost. */
+static double plan_cost(const Solver *self, const double *x, const double *xi) {
+    const int n = self->n;
+    double total = 0.0;
+    for (int i = 0; i < n; i++) {
+        double acc = 0.0;
+        for (int j = 0; j < n; j++) acc += self->P[i * n + j] * x[j];
+        total += x[i] * acc;
+    }
+    double cost = 0.5 * total;
+    if (xi) {
+        double ss = 0.0;
+        for (Py_ssize_t j = 0; j < self->nf; j++) ss += xi[j] * xi[j];
+        cost = cost + 0.5 * ss;
+    }
+    return cost;
+}
+
 /* coeffs(base (nc, s), xi (nf,), out (nc, s)): the rows of the plan, base + K N ξ */
 static PyObject *Solver_coeffs(Solver *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 3) return PyErr_Format(PyExc_TypeError, "coeffs: 3 arguments");
@@ -1023,9 +1048,7 @@ static PyObject *Solver_coeffs(Solver *self, PyObject *const *args, Py_ssize_t n
     if (get(args[0], &base, 'd', rows, 0, "base") < 0) return NULL;
     if (get(args[1], &xi, 'd', self->nf, 0, "xi") < 0) goto c1;
     if (get(args[2], &out, 'd', rows, 1, "out") < 0) goto c2;
-    double *o = D(&out);
-    combine(self->KNt, D(&xi), self->nf, rows, o, 0);
-    for (Py_ssize_t i = 0; i < rows; i++) o[i] = D(&base)[i] + o[i];
+    plan_rows(self, D(&base), D(&xi), D(&out));
     release(&out), release(&xi), release(&base);
     Py_RETURN_NONE;
 c2:
@@ -1045,20 +1068,7 @@ static PyObject *Solver_cost(Solver *self, PyObject *const *args, Py_ssize_t nar
         release(&x);
         return NULL;
     }
-    int n = self->n;
-    const double *xv = D(&x);
-    double total = 0.0;
-    for (int i = 0; i < n; i++) {
-        double acc = 0.0;
-        for (int j = 0; j < n; j++) acc += self->P[i * n + j] * xv[j];
-        total += xv[i] * acc;
-    }
-    double cost = 0.5 * total;
-    if (xi.held) {
-        double ss = 0.0;
-        for (Py_ssize_t j = 0; j < self->nf; j++) ss += D(&xi)[j] * D(&xi)[j];
-        cost = cost + 0.5 * ss;
-    }
+    double cost = plan_cost(self, D(&x), xi.held ? D(&xi) : NULL);
     release(&xi), release(&x);
     return PyFloat_FromDouble(cost);
 }
@@ -1256,17 +1266,21 @@ static PyTypeObject SolverType = {
 
 /* ---------------------------------------------------------------- small helpers ------- */
 
+/* Every v[i] finite. */
+static int all_finite(const double *v, Py_ssize_t n) {
+    double acc = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) acc += v[i] * 0.0; /* NaN or ±inf make NaN */
+    return acc == 0.0;
+}
+
 /* finite(a, b, …) -> every element of every array is finite */
 static PyObject *k_finite(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
     for (Py_ssize_t k = 0; k < nargs; k++) {
         Buf b;
         if (get(args[k], &b, 'd', -1, 0, "array") < 0) return NULL;
-        const double *v = D(&b);
-        Py_ssize_t n = N(&b);
-        double acc = 0.0;
-        for (Py_ssize_t i = 0; i < n; i++) acc += v[i] * 0.0; /* NaN or ±inf make NaN */
+        int finite = all_finite(D(&b), N(&b));
         release(&b);
-        if (acc != 0.0) Py_RETURN_FALSE;
+        if (!finite) Py_RETURN_FALSE;
     }
     Py_RETURN_TRUE;
 }
@@ -1322,6 +1336,18 @@ c1:
     return NULL;
 }
 
+/* Keep, in order, the values of nw[:k] more than tol from every times[:n]; how many. */
+static Py_ssize_t distinct(double *nw, Py_ssize_t k, const double *times, Py_ssize_t n,
+                           double tol) {
+    Py_ssize_t kept = 0;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        double v = nw[i], gap = INFINITY;
+        for (Py_ssize_t j = 0; j < n; j++) gap = fmin(gap, fabs(v - times[j]));
+        if (gap > tol) nw[kept++] = v;
+    }
+    return kept;
+}
+
 /* distinct(new (k,), times (N,), tol) -> m: new[:m] holds, in order, the values of new at
  * more than tol from every one of times */
 static PyObject *k_distinct(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
@@ -1334,12 +1360,7 @@ static PyObject *k_distinct(PyObject *m, PyObject *const *args, Py_ssize_t nargs
         release(&nw);
         return NULL;
     }
-    Py_ssize_t kept = 0;
-    for (Py_ssize_t i = 0; i < N(&nw); i++) {
-        double v = D(&nw)[i], gap = INFINITY;
-        for (Py_ssize_t j = 0; j < N(&tv); j++) gap = fmin(gap, fabs(v - D(&tv)[j]));
-        if (gap > tol) D(&nw)[kept++] = v;
-    }
+    Py_ssize_t kept = distinct(D(&nw), N(&nw), D(&tv), N(&tv), tol);
     release(&tv), release(&nw);
     return PyLong_FromSsize_t(kept);
 }
@@ -1640,12 +1661,6 @@ s1:
  * (~45 % of a two-iteration tick, docs/performance.md). Python keeps the rare paths: the
  * refinement and the root finder of a row of lower degree are called back. */
 
-static int all_finite(const double *v, Py_ssize_t n) {
-    double acc = 0.0;
-    for (Py_ssize_t i = 0; i < n; i++) acc += v[i] * 0.0; /* NaN or ±inf make NaN */
-    return acc == 0.0;
-}
-
 /* Whether x satisfies, exactly, every row i < upto of lower ≤ G x ≤ upper whose sign is 0
  * (the rows a relaxed QP left out; NaN fails). */
 static int rows_hold(const double *G, Py_ssize_t nf, const double *x, const double *lower,
@@ -1922,27 +1937,14 @@ static PyObject *Loop_run(Loop *self, PyObject *const *args, Py_ssize_t nargs) {
                 status = 4;
                 break;
             }
-            combine(S->KNt, xi, nf, rows, coeffs, 0);
-            for (Py_ssize_t i = 0; i < rows; i++) coeffs[i] = base[i] + coeffs[i];
+            plan_rows(S, base, xi, coeffs);
         }
-        { /* the cost, as Solver.cost */
-            const int n = S->n;
-            double total = 0.0, ss = 0.0;
-            for (int i = 0; i < n; i++) {
-                double a = 0.0;
-                for (int j = 0; j < n; j++) a += S->P[i * n + j] * xv[j];
-                total += xv[i] * a;
-            }
-            for (Py_ssize_t j = 0; j < nf; j++) ss += xi[j] * xi[j];
-            double cost = 0.5 * total;
-            cost = cost + 0.5 * ss;
-            PyObject *value = PyFloat_FromDouble(cost);
-            if (!value || PyList_Append(history, value) < 0) {
-                Py_XDECREF(value);
-                goto fail;
-            }
-            Py_DECREF(value);
+        PyObject *cost = PyFloat_FromDouble(plan_cost(S, xv, xi));
+        if (!cost || PyList_Append(history, cost) < 0) {
+            Py_XDECREF(cost);
+            goto fail;
         }
+        Py_DECREF(cost);
         PyObject *checked = check_core(self->kernel, coeffs, nc, lo, hi, qlo_b, qhi_b, nw, bp);
         if (!checked) goto fail;
         int code = (int)PyLong_AsLong(PyTuple_GET_ITEM(checked, 0));
@@ -2011,15 +2013,7 @@ static PyObject *Loop_run(Loop *self, PyObject *const *args, Py_ssize_t nargs) {
                 break;
             }
         }
-        if (n_t) { /* k_distinct: the new instants more than 1e-9 s from every sampled one */
-            Py_ssize_t kept = 0;
-            for (Py_ssize_t i = 0; i < n_new; i++) {
-                double v = nw[i], gap = INFINITY;
-                for (Py_ssize_t j = 0; j < n_t; j++) gap = fmin(gap, fabs(v - T[j]));
-                if (gap > 1e-9) nw[kept++] = v;
-            }
-            n_new = kept;
-        }
+        if (n_t) n_new = distinct(nw, n_new, T, n_t, 1e-9); /* not sampled yet */
         if (n_new == 0) {
             status = 1;
             break;

@@ -399,14 +399,22 @@ class Problem:
         """The checks the compiled loop leaves to Python, on the plan's rows ``coeffs``: the
         refinement of rows ``found`` (``code`` 3: :meth:`_check`'s, new instants unchanged),
         or numpy's whole check (``code`` < 0: a row of lower degree; its new instants)."""
-        lower, upper = (self._res_lower, self._res_upper) if reserve else (self.lower, self.upper)
+        lower, upper, qp_lower, qp_upper = self._checked_bounds(reserve)
         if code == 3:
             rows = np.array(found, dtype=np.intp)
             return self.kernel.refine(coeffs, lower, upper, rows, breakpoints), None
-        qp_lower, qp_upper = (
-            (self._gov_lower, self._gov_upper) if reserve else (self._qp_lower, self._qp_upper)
-        )
         return self._check_py(coeffs, lower, upper, qp_lower, qp_upper)
+
+    def _checked_bounds(
+        self, governed: bool
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The bounds :meth:`_check` certifies and the QP's it samples: ``(lower, upper,
+        qp_lower, qp_upper)``. While governing, the certified bounds are the reserve's (inside
+        the true ones): the shifted plan then keeps the reserve for all t, so the next tick's
+        reserve problem has it as a candidate (docs/algorithm.md §7)."""
+        if governed:
+            return self._res_lower, self._res_upper, self._gov_lower, self._gov_upper
+        return self.lower, self.upper, self._qp_lower, self._qp_upper
 
     def unconstrained_cost(self, x0: ArrayLike) -> float:
         """``½ x0ᵀ P_s x0``: the optimum of (6) without (6c)."""
@@ -663,7 +671,6 @@ class Problem:
                 kappa,
             )
         history: list[float] = []
-        xi = np.zeros(self.n_free)
         if self.n_free == 0 and gov is None:
             # No freedom left: F x0 is the only trajectory; it holds or (6) is infeasible.
             only, _ = self._check(base)
@@ -688,6 +695,7 @@ class Problem:
             return self._run_loop(
                 x_eff, times, warm_signs, max_iterations, n_max, deadline_ns, reserve, start_ns
             )
+        xi = np.zeros(self.n_free)
         if warm_signs is None:
             signs = np.zeros(times.size * n_c, dtype=np.int8)
         else:
@@ -957,13 +965,7 @@ class Problem:
         computed: when they show a violation of the true bounds the Bézier refinement could only
         confirm it, so it is skipped; otherwise the refinement decides.
         """
-        # While governing, the certified bounds are the reserve's (inside the true ones): the
-        # shifted plan then keeps the reserve for all t, so the next tick's reserve problem
-        # has it as a candidate (docs/algorithm.md §7).
-        lower, upper = (self._res_lower, self._res_upper) if governed else (self.lower, self.upper)
-        qp_lower, qp_upper = (
-            (self._gov_lower, self._gov_upper) if governed else (self._qp_lower, self._qp_upper)
-        )
+        lower, upper, qp_lower, qp_upper = self._checked_bounds(governed)
         compiled = self._compiled
         if compiled is not None:
             new = np.empty(coeffs.size)
